@@ -1,0 +1,47 @@
+"""`diffphy` command line: one sub-command per module in COMMANDS.
+
+Each command module defines `register(subparsers)` which adds its parser and sets
+`func=run(args) -> int`. User errors (DiffPhyError) print one line, no traceback, exit code 2.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .errors import DiffPhyError
+
+#: command modules (diffphy_core.commands.<name>)
+COMMANDS = [
+    "demo", "reconstruct", "evaluate", "export", "importer", "bench", "studio",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="diffphy", description="DiffPhy Studio: physically plausible motion from video.")
+    sub = p.add_subparsers(dest="command", required=True)
+    for name in COMMANDS:
+        try:
+            mod = importlib.import_module(f"diffphy_core.commands.{name}")
+        except ModuleNotFoundError as e:
+            if e.name == f"diffphy_core.commands.{name}":
+                continue  # command not built in this checkout
+            raise
+        mod.register(sub)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except DiffPhyError as e:
+        print(f"diffphy {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"diffphy {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

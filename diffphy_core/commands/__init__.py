@@ -1,0 +1,1 @@
+"""CLI sub-commands (see diffphy_core/cli.py)."""
