@@ -202,3 +202,18 @@ def rest_landmarks_default() -> np.ndarray:
         off = np.array(DEFAULT_OFFSETS_M[b])
         pos[b] = off if p is None else pos[p] + off
     return np.array([pos[b] + np.array(o) for _, b, o in LANDMARK_DEFS])
+
+
+# OpenPose BODY_25 (added for the OpenPose importer: its heels and toes feed the ground contact)
+BODY25 = (
+    "Nose", "Neck", "RShoulder", "RElbow", "RWrist", "LShoulder", "LElbow", "LWrist", "MidHip",
+    "RHip", "RKnee", "RAnkle", "LHip", "LKnee", "LAnkle", "REye", "LEye", "REar", "LEar",
+    "LBigToe", "LSmallToe", "LHeel", "RBigToe", "RSmallToe", "RHeel",
+)
+CONVENTION_MAPS["body25"] = {
+    **_limbs(lambda s, j: f"{s.upper()}{j.capitalize()}"),
+    "pelvis": ["MidHip"], "thorax": ["Neck"], "nose": ["Nose"], "head": ["LEar", "REar"],
+    "l_heel": ["LHeel"], "r_heel": ["RHeel"],
+    "l_toe": ["LBigToe", "LSmallToe"], "r_toe": ["RBigToe", "RSmallToe"],
+}
+CONVENTION_NAMES["body25"] = BODY25
