@@ -1,0 +1,13 @@
+"""Animation exporters: BVH, glTF binary (GLB), MJCF + qpos, npz + CSV.
+
+Every exporter has the signature `fn(result, out_path, source="physics", fps=None) -> list[Path]`
+(the files written); `EXPORTERS` maps a format name to it (the CLI and the studio's download
+buttons call them through this dict). `source` picks the simulated ("physics") or the retargeted
+("kinematics") track; `fps` resamples it (linear root position, slerp rotations), None keeps the
+video's frame rate.
+"""
+from __future__ import annotations
+
+from .bvh import export_bvh
+
+EXPORTERS = {"bvh": export_bvh}
