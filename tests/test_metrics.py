@@ -260,3 +260,34 @@ def test_report_on_a_result_is_json_ready_and_rejects_other_clips():
 
     with pytest.raises(InputError, match="frames"):
         metrics.report(res, reference=ref.slice(0, 4))
+
+
+def test_evaluate_command_writes_json_and_table(tmp_path, capsys):
+    from diffphy_core import estimates as est_mod
+    from diffphy_core.cli import main
+
+    shape, q, lm = _standing(T=6)
+    T = q.shape[0]
+    res = ReconstructionResult(
+        fps=30.0, sim_dt_s=0.002, body=shape, scene=Scene(world_from_camera=WORLD_FROM_CAMERA),
+        intrinsics=K, image_size=(640, 480), kin_qpos_frames=q, qpos_frames=q, qpos_steps=q,
+        qvel_steps=np.zeros((T, 54)), landmarks_world=lm, kin_landmarks_world=lm,
+        joint_torques_nm=np.zeros((T, 48)), contact_force_n=np.zeros((T, 2, 3)),
+        contact_cop_m=np.zeros((T, 2, 3)), contact_groups=("l_foot", "r_foot"), loss_history=np.zeros(1),
+        bad_frames=np.zeros(T, bool))
+    res.save(tmp_path / "result.npz")
+    lm_cam = _to_camera_by_hand(lm)
+    est_mod.save(_estimates(lm_cam + np.array([0.003, 0.004, 0.0])), tmp_path / "ref.npz")
+    est_mod.save(_estimates(lm_cam, px_offset=(0.0, 2.0)), tmp_path / "est.npz")
+    rc = main(["evaluate", str(tmp_path / "result.npz"), "--reference", str(tmp_path / "ref.npz"),
+               "--estimates", str(tmp_path / "est.npz"), "--json", str(tmp_path / "out" / "m.json")])
+    assert rc == 0
+    out = json.loads((tmp_path / "out" / "m.json").read_text())
+    for row in ("kinematics", "physics"):
+        assert out[row]["mpjpe_g"] == pytest.approx(5.0)
+        assert out[row]["mpjpe_2d"] == pytest.approx(2.0)
+    assert "MPJPE-G" in capsys.readouterr().out
+    # a reference of another length is a user error naming the file, not a traceback
+    est_mod.save(_estimates(lm_cam[:4]), tmp_path / "short.npz")
+    assert main(["evaluate", str(tmp_path / "result.npz"), "--reference", str(tmp_path / "short.npz")]) == 2
+    assert "short.npz" in capsys.readouterr().err
