@@ -9,5 +9,6 @@ video's frame rate.
 from __future__ import annotations
 
 from .bvh import export_bvh
+from .gltf import export_glb
 
-EXPORTERS = {"bvh": export_bvh}
+EXPORTERS = {"bvh": export_bvh, "glb": export_glb}
