@@ -11,5 +11,6 @@ from __future__ import annotations
 from .bvh import export_bvh
 from .gltf import export_glb
 from .mjcf import export_mjcf
+from .npz import export_npz
 
-EXPORTERS = {"bvh": export_bvh, "glb": export_glb, "mjcf": export_mjcf}
+EXPORTERS = {"bvh": export_bvh, "glb": export_glb, "mjcf": export_mjcf, "npz": export_npz}
