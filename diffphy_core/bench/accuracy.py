@@ -1,0 +1,190 @@
+"""`diffphy bench accuracy --mocap FILE.bvh --protocol clean|noisy ...`: accuracy on motion capture.
+
+The mocap's landmarks, resampled to VIDEO_FPS, are seen by a virtual static camera
+(importers.bvh.mocap_to_estimates): that gives clean 3D (camera frame) and 2D estimates. Protocol
+`clean` reconstructs from them directly (the paper's "mocap as input" experiment); `noisy` first
+corrupts them with the error model synth.corrupt (seeded). Either way the clean estimates are the
+reference for the 3D errors and their 2D keypoints for MPJPE-2d (the true image positions, not the
+corrupted ones). The ground is estimated by the pipeline (eq. 1) as for a video; its angle to the
+mocap's true vertical is reported as ground_angle_deg.
+
+Also holds the helpers the pose2sim benchmark shares: settings flags, machine string, JSON out.
+"""
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .. import metrics
+from ..errors import DiffPhyError, InputError
+
+#: estimates are made at a video's frame rate, whatever the mocap's
+VIDEO_FPS = 30.0
+
+
+# ---------------------------------------------------------------- shared helpers
+def add_settings_args(p, window_steps: int = 960, basin_steps: int = 5, iterations: int = 50) -> None:
+    p.add_argument("--window-steps", type=int, default=window_steps, help="simulation steps per window (paper: 960)")
+    p.add_argument("--basin-steps", type=int, default=basin_steps, help="local searches per window (paper: 5)")
+    p.add_argument("--iterations", type=int, default=iterations, help="BFGS iterations per local search (paper: 50)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (basin hopping; noise of the noisy protocol)")
+    p.add_argument("--json", type=Path, default=None, help="write the results here")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+
+
+def _require(module: str, why: str):
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as e:
+        if e.name == module:
+            raise DiffPhyError(f"{why} needs {module}, which is not in this installation.") from None
+        raise
+
+
+def make_settings(args):
+    Settings = _require("diffphy_core.optimize", "the benchmark").Settings
+    for name in ("window_steps", "basin_steps", "iterations"):
+        if getattr(args, name) < 1:
+            raise InputError("<command line>", f"--{name.replace('_', '-')} must be at least 1, found {getattr(args, name)}.",
+                             "pass a positive number.", name)
+    return Settings(window_steps=args.window_steps, basin_steps=args.basin_steps, iterations=args.iterations,
+                    seed=args.seed)
+
+
+def machine_string() -> str:
+    """Platform, CPU model and core count, and the JAX accelerator if any."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    parts = [platform.platform(), f"{cpu} x{os.cpu_count()}"]
+    try:
+        import jax
+
+        dev = jax.devices()[0]
+        parts.append(f"jax {jax.__version__} {dev.platform}" + ("" if dev.platform == "cpu" else f" {dev.device_kind}"))
+    except Exception as e:  # no usable backend: say so instead of failing the benchmark
+        parts.append(f"jax unavailable ({type(e).__name__})")
+    return ", ".join(parts)
+
+
+def reconstruct(est, settings, quiet: bool = False):
+    """The lead's pipeline with a progress line on stderr; returns (result, seconds)."""
+    pipeline = _require("diffphy_core.pipeline", "the benchmark")
+
+    def progress(p):
+        if not quiet:
+            print(f"\rwindow {p.window + 1}/{p.n_windows} basin {p.basin + 1} it {p.iteration} "
+                  f"loss {p.best_loss:.4g} ({p.elapsed_s:.0f} s)   ", end="", file=sys.stderr, flush=True)
+
+    t0 = time.perf_counter()
+    res = pipeline.reconstruct(est, scene=None, settings=settings, progress=progress, cancel=None)
+    if not quiet:
+        print(file=sys.stderr)
+    return res, time.perf_counter() - t0
+
+
+def up_angle_deg(world_from_camera: np.ndarray, true_up_in_camera: np.ndarray) -> float:
+    """Angle (degrees) between an estimated world's z axis, seen from the camera, and a true up vector
+    given in the camera frame. world_from_camera maps camera points to the world, so its rotation's
+    third row is the world z axis in camera coordinates."""
+    up_est = np.asarray(world_from_camera, np.float64)[2, :3]
+    up_true = np.asarray(true_up_in_camera, np.float64)
+    c = float(up_est @ up_true / (np.linalg.norm(up_est) * np.linalg.norm(up_true)))
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def write_and_print(out: dict, json_path, title: str) -> None:
+    from ..commands.evaluate import write_json
+
+    print(title)
+    print(metrics.format_table(out))
+    if json_path is not None:
+        write_json(json_path, out)
+        print(f"wrote {json_path}")
+
+
+# ---------------------------------------------------------------- mocap input
+def resample_landmarks(landmarks: np.ndarray, fps: float, start_s: float, seconds: float,
+                       out_fps: float = VIDEO_FPS) -> np.ndarray:
+    """Cut [start_s, start_s + seconds] out of (T, J, 3) landmarks at fps and resample it to out_fps
+    by linear interpolation in time. Frame i of the output is at start_s + i / out_fps."""
+    T = landmarks.shape[0]
+    duration = (T - 1) / fps
+    if start_s < 0 or start_s >= duration:
+        raise InputError("<command line>", f"--start-s {start_s} is outside the motion (0 to {duration:.2f} s).",
+                         "pick a start time inside the clip.", "start_s")
+    n = int(np.floor(min(seconds, duration - start_s) * out_fps + 1e-9)) + 1
+    if seconds <= 0 or n < 4:
+        raise InputError("<command line>", f"--seconds {seconds} gives {n} frames at {out_fps:g} fps.",
+                         f"ask for at least {4 / out_fps:.2f} s inside the clip.", "seconds")
+    x = (start_s + np.arange(n) / out_fps) * fps
+    i0 = np.minimum(np.floor(x).astype(int), T - 2)
+    u = (x - i0)[:, None, None]
+    return landmarks[i0] * (1 - u) + landmarks[i0 + 1] * u
+
+
+def mocap_estimates(path, start_s: float, seconds: float):
+    """(clean estimates in the virtual camera, its world_from_camera) of a BVH clip at VIDEO_FPS."""
+    bvh = _require("diffphy_core.importers.bvh", "the accuracy benchmark")
+    motion = bvh.load_bvh(path)
+    lm, fps = bvh.bvh_landmarks_world(motion)
+    lm30 = resample_landmarks(np.asarray(lm, np.float64), float(fps), start_s, seconds)
+    est, world_from_camera = bvh.mocap_to_estimates(lm30, VIDEO_FPS)
+    return est, np.asarray(world_from_camera, np.float64)
+
+
+def corrupt(est, seed: int):
+    synth = _require("diffphy_core.synth", "the noisy protocol")
+    rng = np.random.default_rng(seed)
+    params = synth.ErrorParams() if hasattr(synth, "ErrorParams") else None
+    return synth.corrupt(est, rng, params)
+
+
+def run_accuracy(mocap: Path, protocol: str, seconds: float, start_s: float, settings, quiet: bool = False) -> dict:
+    t0 = time.perf_counter()
+    clean, world_from_camera = mocap_estimates(mocap, start_s, seconds)
+    est = clean if protocol == "clean" else corrupt(clean, settings.seed)
+    res, rec_s = reconstruct(est, settings, quiet)
+    rep = metrics.report(res, estimates=clean, reference=clean)
+    true_up = np.asarray(world_from_camera)[2, :3]  # the mocap's z axis in the camera frame
+    return {
+        "benchmark": "accuracy", "protocol": protocol, "mocap": Path(mocap).name, "start_s": start_s,
+        "seconds": seconds, "fps": VIDEO_FPS, "frames": clean.n_frames,
+        "settings": dataclasses.asdict(settings),
+        **rep,
+        "ground_angle_deg": up_angle_deg(res.scene.world_from_camera, true_up),
+        "reconstruct_s": rec_s, "wall_s": time.perf_counter() - t0, "machine": machine_string(),
+    }
+
+
+def register(bsub) -> None:
+    p = bsub.add_parser("accuracy", help="accuracy on motion capture seen by a virtual camera (clean or noisy input)")
+    p.add_argument("--mocap", type=Path, required=True, help="BVH motion capture file")
+    p.add_argument("--protocol", choices=("clean", "noisy"), default="clean",
+                   help="clean: the mocap's own 2D/3D as input; noisy: corrupted by synth.corrupt (--seed)")
+    p.add_argument("--seconds", type=float, default=2.0, help="length of the clip to reconstruct (s)")
+    p.add_argument("--start-s", type=float, default=0.0, help="start of the clip in the mocap (s)")
+    add_settings_args(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    settings = make_settings(args)
+    out = run_accuracy(args.mocap, args.protocol, args.seconds, args.start_s, settings, args.quiet)
+    write_and_print(out, args.json,
+                    f"accuracy: {out['mocap']} {out['protocol']}, {out['frames']} frames @ {out['fps']:g} fps, "
+                    f"ground {out['ground_angle_deg']:.2f} deg off, {out['wall_s']:.0f} s on {out['machine']}")
+    return 0
