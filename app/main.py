@@ -1,0 +1,116 @@
+"""`diffphy-studio`: start the studio web app.
+
+    diffphy-studio                                   # the built-in demo clip
+    diffphy-studio --video V.mp4 --estimates E.npz   # a new project (default folder: runs/studio/<name>)
+    diffphy-studio --project DIR                     # reopen a project
+
+Binds 127.0.0.1 by default; pass --host 0.0.0.0 (with --token) to serve a network.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+from pathlib import Path
+
+from diffphy_core.errors import DiffPhyError, InputError
+from diffphy_core.session import SESSION_FILE, Session
+
+LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--video", type=Path, help="video of the clip (optional: keypoints show on grey without it)")
+    p.add_argument("--estimates", type=Path, help="kinematic estimates .npz (README 'Formats')")
+    p.add_argument("--project", type=Path, help="project folder (created from --video/--estimates, or reopened)")
+    p.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1: this machine only)")
+    p.add_argument("--port", type=int, default=8080, help="port (the next free one is used if taken)")
+    p.add_argument("--token", default=None, help="access token required from browsers (open URL?token=T once)")
+    p.add_argument("--max-upload-mb", type=float, default=500.0, help="largest accepted upload, MB (default 500)")
+
+
+def open_session(args) -> Session:
+    """The project the arguments name; the built-in demo when they name none."""
+    if args.estimates is not None:
+        folder = args.project or Path("runs") / "studio" / args.estimates.stem
+        if (folder / SESSION_FILE).exists():
+            raise InputError(folder, "already holds a project.",
+                             "reopen it with --project alone, or pass another --project folder.")
+        from diffphy_core import estimates, video
+
+        n = video.probe(args.video).n_frames if args.video is not None else None
+        estimates.load(args.estimates, n_video_frames=n)  # refuse bad inputs before creating anything
+        return Session.create(folder, estimates_path=args.estimates, video_path=args.video)
+    if args.video is not None:
+        raise InputError(args.video, "a video needs its kinematic estimates.",
+                         "pass --estimates E.npz too (make them with `diffphy importer`).")
+    if args.project is not None:
+        return Session.open(args.project)
+    from diffphy_core import synth
+
+    demo = Path(synth.ensure_builtin_demo())
+    video_path = demo / "video.mp4"
+    return Session.open_or_create(demo / "studio_project", estimates_path=demo / "estimates.npz",
+                                  video_path=video_path if video_path.exists() else None)
+
+
+def start(args, verbose: bool = True):
+    """Start the server and the studio; returns (server, studio, url). The caller runs the loop."""
+    import viser
+
+    from . import auth, core
+    from .studio import Studio
+
+    session = open_session(args)
+    tracks = core.build_tracks(session)  # before the server, so bad inputs leave nothing running
+    if args.token:
+        auth.require_token(args.token)
+    server = viser.ViserServer(host=args.host, port=args.port, verbose=False)
+    server.gui.configure_theme(show_share_button=False, control_width="large", dark_mode=False)
+    studio = Studio(server, session, max_upload_bytes=int(args.max_upload_mb * 1e6), tracks=tracks)
+    host = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
+    url = f"http://{host}:{server.get_port()}/" + (f"?token={args.token}" if args.token else "")
+    if verbose:
+        if args.host not in LOCAL_HOSTS:
+            print(f"diffphy-studio: warning: serving on {args.host}, reachable from other machines"
+                  + ("" if args.token else " without a token: pass --token"), file=sys.stderr)
+        print(f"diffphy-studio: open {url}  (project {session.folder})", flush=True)
+    return server, studio, url
+
+
+def loop(studio, stop: threading.Event | None = None, period_s: float = 1.0 / 60.0) -> None:
+    """The one loop that updates the scene (callbacks only set flags)."""
+    while stop is None or not stop.is_set():
+        t0 = time.time()
+        try:
+            studio.tick()
+        except DiffPhyError as e:
+            studio.notify(None, "Error", str(e), "red")
+        time.sleep(max(0.0, period_s - (time.time() - t0)))
+
+
+def run(args) -> int:
+    server, studio, _ = start(args)
+    try:
+        loop(studio)
+    finally:
+        server.stop()
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="diffphy-studio", description="DiffPhy Studio web app (Viser).")
+    add_arguments(p)
+    args = p.parse_args(argv)
+    try:
+        return run(args)
+    except DiffPhyError as e:
+        print(f"diffphy-studio: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,488 @@
+"""The studio controller: wires the GUI to the Session, the worker and the scene.
+
+GUI callbacks (viser's thread pool) only record edits in the Session or set flags in UiState;
+`tick`, called by the main loop, redraws whatever the flags say changed.
+"""
+from __future__ import annotations
+
+import dataclasses
+import io
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import viser
+from scipy.spatial.transform import Rotation
+
+from diffphy_core import estimates as estimates_mod
+from diffphy_core import metrics, optimize, quat
+from diffphy_core.errors import DiffPhyError, InputError
+from diffphy_core.scene import Box, Scene
+from diffphy_core.session import Session
+
+from . import core, panels
+from .frames import FrameSource, draw_bad_banner, draw_points
+from .state import Tracks, UiState
+from .view import SceneView
+from .worker import ReconstructWorker, RunRequest
+
+KEYPOINT_RGB = (40, 220, 90)
+REPROJECTED_RGB = (255, 140, 40)
+
+
+def _exporters() -> dict:
+    try:
+        from diffphy_core.export import EXPORTERS
+    except ImportError:
+        return {}
+    return dict(EXPORTERS)
+
+
+class Studio:
+    def __init__(self, server: viser.ViserServer, session: Session, max_upload_bytes: int = 500_000_000,
+                 tracks: Tracks | None = None):
+        self.server = server
+        self.session = session
+        self.max_upload_bytes = int(max_upload_bytes)
+        self.ui = UiState()
+        self.exporters = _exporters()
+        self.tracks: Tracks = tracks if tracks is not None else core.build_tracks(session)
+        self.ui.fps = float(self.tracks.est.fps)
+        self.frames = FrameSource(session.video_path, self.tracks.est.image_size)
+        self.view = SceneView(server)
+        self.panels = panels.build(server, self.tracks.n_frames, self.ui.fps, self.frames.frame(0), self.exporters)
+        self.worker = ReconstructWorker(self.ui.run, self.ui.lock, self._on_best, self._on_done)
+        self._last_advance = time.time()
+        self._run_shown = -1
+        self._metrics_text = None
+        self._wire()
+        self.view.on_box_gizmo = self._guarded_gizmo(self.on_box_gizmo)
+        self.view.on_ground_gizmo = self._guarded_gizmo(self.on_ground_gizmo)
+        session.listeners.append(self._on_session_change)
+        self._rebuild_all()
+
+    # ------------------------------------------------------------ helpers
+    def notify(self, client, title: str, body: str, color: str = "blue") -> None:
+        targets = [client] if client is not None else list(self.server.get_clients().values())
+        for c in targets:
+            c.add_notification(title, body, color=color, auto_close_seconds=8.0)
+
+    def _guard(self, fn):
+        """Run a callback; user errors become a red notification and change nothing."""
+        def cb(ev):
+            try:
+                fn(ev)
+            except DiffPhyError as e:
+                self.notify(ev.client, "Not applied", str(e), "red")
+        return cb
+
+    def _guarded_gizmo(self, fn):
+        def cb(phase):
+            try:
+                fn(phase)
+            except DiffPhyError as e:
+                self.notify(None, "Not applied", str(e), "red")
+        return cb
+
+    def _rebuild_all(self) -> None:
+        with self.ui.lock:
+            self.view.set_body(self.tracks.body)
+            self.ui.scene_dirty = self.ui.frame_dirty = self.ui.plots_dirty = True
+        self._sync_fields()
+
+    # ------------------------------------------------------------ wiring
+    def _wire(self) -> None:
+        p, ui, s = self.panels, self.ui, self.session
+
+        @p.frame.on_update
+        def _(ev):
+            ui.frame = int(p.frame.value)
+            ui.frame_dirty = True
+
+        @p.play.on_update
+        def _(ev):
+            ui.playing = bool(p.play.value)
+            self._last_advance = time.time()
+
+        @p.fps.on_update
+        def _(ev):
+            ui.fps = float(p.fps.value)
+
+        for name in ("show_kin", "show_phys", "show_keypoints", "side_by_side"):
+            def make(n):
+                def cb(ev):
+                    setattr(ui, n, bool(getattr(p, n).value))
+                    ui.frame_dirty = ui.scene_dirty = True
+                return cb
+            getattr(p, name).on_update(make(name))
+
+        p.undo.on_click(self._guard(lambda ev: s.undo() or self.notify(ev.client, "Undo", "nothing to undo")))
+        p.redo.on_click(self._guard(lambda ev: s.redo() or self.notify(ev.client, "Redo", "nothing to redo")))
+        self.server.gui.add_command("Mark frame bad", hotkey="B").on_trigger(
+            lambda ev: s.set_bad_frames(ui.frame, ui.frame))
+        self.server.gui.add_command("Undo", hotkey="Z", modifier="cmd/ctrl").on_trigger(lambda ev: s.undo())
+        self.server.gui.add_command("Redo", hotkey="Y", modifier="cmd/ctrl").on_trigger(lambda ev: s.redo())
+
+        # ground
+        p.ground_estimate.on_click(self._guard(self._estimate_ground))
+
+        @p.ground_gizmo.on_update
+        def _(ev):
+            self.view.ground_gizmo.visible = bool(p.ground_gizmo.value)
+
+        def ground_fields(ev):
+            if ev.client is None:
+                return
+            T = np.eye(4)
+            T[:3, :3] = Rotation.from_euler("xyz", p.ground_rot_deg.value, degrees=True).as_matrix()
+            T[:3, 3] = p.ground_pos.value
+            s.set_ground(T)
+
+        p.ground_pos.on_update(self._guard(ground_fields))
+        p.ground_rot_deg.on_update(self._guard(ground_fields))
+
+        # boxes
+        p.box_add.on_click(self._guard(self._add_box))
+        p.box_delete.on_click(self._guard(lambda ev: self._selected() is not None and s.delete_box(self._selected())))
+
+        @p.box_select.on_update
+        def _(ev):
+            ui.selected_box = self._selected()
+            ui.scene_dirty = True
+            self._sync_fields()
+
+        def box_fields(ev):
+            i = self._selected()
+            if ev.client is None or i is None:
+                return
+            b = s.edits.boxes[i]
+            s.update_box(i, dataclasses.replace(b, center_m=tuple(map(float, p.box_center.value)),
+                                                half_size_m=tuple(float(v) / 2.0 for v in p.box_size.value)))
+
+        p.box_center.on_update(self._guard(box_fields))
+        p.box_size.on_update(self._guard(box_fields))
+
+        # bad frames
+        p.bad_mark.on_click(self._guard(lambda ev: s.set_bad_frames(ui.frame, ui.frame, True)))
+        p.bad_clear.on_click(self._guard(lambda ev: s.set_bad_frames(ui.frame, ui.frame, False)))
+        p.bad_mark_range.on_click(self._guard(lambda ev: s.set_bad_frames(int(p.bad_from.value), int(p.bad_to.value), True)))
+        p.bad_clear_range.on_click(self._guard(lambda ev: s.set_bad_frames(int(p.bad_from.value), int(p.bad_to.value), False)))
+
+        # body
+        def body_fields(ev):
+            if ev.client is not None:
+                s.set_body(float(p.height.value), float(p.mass.value))
+
+        p.height.on_update(self._guard(body_fields))
+        p.mass.on_update(self._guard(body_fields))
+
+        # reconstruct
+        p.run.on_click(self._guard(self._start_run))
+        p.cancel.on_click(lambda ev: self.worker.cancel())
+        defaults = optimize.Settings()
+        for name, h in p.advanced.items():
+            def make_adv(n, handle):
+                kind = type(getattr(defaults, n))  # int fields stay ints
+
+                def cb(ev):
+                    if ev.client is not None:
+                        s.set_settings(**{n: kind(handle.value)})
+                return cb
+            h.on_update(self._guard(make_adv(name, h)))
+
+        # results
+        for fmt, btn in p.exports.items():
+            btn.on_click(self._guard(lambda ev, f=fmt: self._export(ev.client, f)))
+        p.record.on_click(self._guard(lambda ev: self._record(ev.client)))
+
+        # files
+        p.upload_video.on_upload(self._guard(lambda ev: self._upload(ev.client, p.upload_video.value, "video")))
+        p.upload_estimates.on_upload(self._guard(lambda ev: self._upload(ev.client, p.upload_estimates.value, "estimates")))
+
+    def _selected(self) -> int | None:
+        v = self.panels.box_select.value
+        names = [f"{i}: {b.name}" for i, b in enumerate(self.session.edits.boxes)]
+        return names.index(v) if v in names else None
+
+    # ------------------------------------------------------------ session -> view
+    def _on_session_change(self, label: str) -> None:
+        """Called after every edit (any thread): bring the tracks in line with the edits."""
+        e = self.session.edits
+        with self.ui.lock:
+            tr = self.tracks
+            want = tr.estimated_world_from_camera if e.world_from_camera is None else np.asarray(e.world_from_camera)
+            if not np.allclose(want, tr.world_from_camera):
+                tr = core.rebase(tr, want)
+            shape = core.body_for(self.session, tr.est)
+            if not (np.isclose(shape.height_m, tr.body.height_m) and np.isclose(shape.mass_kg, tr.body.mass_kg)):
+                tr = dataclasses.replace(tr, body=shape)
+                self.view.set_body(shape)
+            tr = dataclasses.replace(tr, est=self.session.load_estimates()) if "bad frames" in label else tr
+            self.tracks = tr
+            nb = len(e.boxes)
+            if self.ui.selected_box is not None and self.ui.selected_box >= nb:
+                self.ui.selected_box = nb - 1 if nb else None
+            if label == "add box":
+                self.ui.selected_box = nb - 1
+            self.ui.scene_dirty = self.ui.frame_dirty = self.ui.plots_dirty = True
+        self._sync_fields()
+
+    def _sync_fields(self) -> None:
+        """Show the session's values in the edit fields (programmatic sets: client None)."""
+        p, e, tr = self.panels, self.session.edits, self.tracks
+        T = tr.world_from_camera
+        p.ground_pos.value = tuple(np.round(T[:3, 3], 4))
+        p.ground_rot_deg.value = tuple(np.round(Rotation.from_matrix(T[:3, :3]).as_euler("xyz", degrees=True), 3))
+        names = [f"{i}: {b.name}" for i, b in enumerate(e.boxes)]
+        p.box_select.options = tuple(names) if names else ("none",)
+        sel = self.ui.selected_box
+        p.box_select.value = names[sel] if sel is not None and sel < len(names) else (names[-1] if names else "none")
+        if sel is not None and sel < len(e.boxes):
+            p.box_center.value = tuple(e.boxes[sel].center_m)
+            p.box_size.value = tuple(2.0 * np.asarray(e.boxes[sel].half_size_m))
+        p.height.value = round(float(tr.body.height_m), 3)
+        p.mass.value = round(float(tr.body.mass_kg), 2)
+        defaults = optimize.Settings()
+        for name, h in p.advanced.items():
+            h.value = e.settings.get(name, getattr(defaults, name))
+        p.bad_info.content = f"**Bad frames:** {panels.frame_ranges(e.bad_frames)}"
+        p.undo.disabled = not self.session.can_undo
+        p.redo.disabled = not self.session.can_redo
+        vn = self.session.video_name or "none (keypoints on grey)"
+        p.files_info.content = (f"**Project:** `{self.session.folder}`  \n**Video:** `{vn}`  \n"
+                                f"**Estimates:** `{self.session.estimates_name}`  \n"
+                                f"Upload limit {self.max_upload_bytes / 1e6:.0f} MB.")
+
+    # ------------------------------------------------------------ edits needing the core
+    def _estimate_ground(self, ev) -> None:
+        from diffphy_core import pipeline
+
+        self.notify(ev.client, "Ground", "estimating the ground plane from the kinematic track…")
+        setup = pipeline.prepare(self.session.load_estimates(), scene=None, body=self.tracks.body)
+        with self.ui.lock:
+            self.tracks = dataclasses.replace(self.tracks, estimated_world_from_camera=np.asarray(setup.scene.world_from_camera))
+        self.session.set_ground(setup.scene.world_from_camera)
+
+    def _add_box(self, ev) -> None:
+        tr = self.tracks
+        root = tr.kin_qpos[int(np.clip(self.ui.frame, 0, tr.n_frames - 1)), :3]
+        n = len(self.session.edits.boxes)
+        self.session.add_box(Box(center_m=(float(root[0]) + 0.6, float(root[1]), 0.2), half_size_m=(0.2, 0.2, 0.2),
+                                 name=f"box{n + 1}"))
+
+    def on_box_gizmo(self, phase: str) -> None:
+        """Gizmo drag: move the box live; record one undoable edit when the drag ends."""
+        i = self.ui.selected_box
+        g = self.view.box_gizmo
+        if i is None or g is None or i >= len(self.session.edits.boxes):
+            return
+        b = dataclasses.replace(self.session.edits.boxes[i], center_m=tuple(map(float, g.position)),
+                                quat_wxyz=tuple(map(float, quat.normalize(np.asarray(g.wxyz)))))
+        if phase == "end":
+            self.session.update_box(i, b)
+        else:
+            self.view.move_box(i, b)
+
+    def on_ground_gizmo(self, phase: str) -> None:
+        g = self.view.ground_gizmo
+        if phase != "end":
+            return
+        T = np.eye(4)
+        T[:3, :3] = quat.to_matrix(quat.normalize(np.asarray(g.wxyz, np.float64)))
+        T[:3, 3] = g.position
+        self.session.set_ground(T)
+
+    # ------------------------------------------------------------ reconstruction
+    def _start_run(self, ev) -> None:
+        if self.worker.running:
+            self.notify(ev.client, "Already running", "a reconstruction is running; cancel it first.", "yellow")
+            return
+        tr = self.tracks
+        scene = Scene(world_from_camera=tr.world_from_camera, boxes=list(self.session.edits.boxes))
+        req = RunRequest(est=self.session.load_estimates(), scene=scene, body=tr.body,
+                         settings=dict(self.session.edits.settings))
+        self.worker.start(req)
+        self.panels.cancel.disabled = False
+        self.panels.run.disabled = True
+
+    def _on_best(self, qpos: np.ndarray) -> None:
+        with self.ui.lock:
+            tr = self.tracks
+            if qpos.shape != tr.kin_qpos.shape:
+                return
+            _, _, lm = core.body_mod.forward_kinematics(tr.body, qpos[:, :3], qpos[:, 3:7], qpos[:, 7:].reshape(-1, 16, 4))
+            self.tracks = core.with_physics(tr, qpos, np.asarray(lm))
+            self.ui.frame_dirty = True
+
+    def _on_done(self, result, error) -> None:
+        if result is not None:
+            self.session.set_result(result)
+            with self.ui.lock:
+                self.tracks = core.with_physics(self.tracks, result.qpos_frames, result.landmarks_world, result)
+                self.ui.frame_dirty = self.ui.plots_dirty = self.ui.scene_dirty = True
+            self.notify(None, "Reconstruction", self.ui.run.message, "green")
+        elif error:
+            self.notify(None, "Reconstruction failed", error, "red")
+        self.panels.cancel.disabled = True
+        self.panels.run.disabled = False
+
+    # ------------------------------------------------------------ export / upload
+    def _export(self, client, fmt: str) -> None:
+        res = self.tracks.result
+        if res is None:
+            raise InputError(None, "there is no reconstruction to export yet.", "press Reconstruct first.")
+        out = self.session.folder / "exports"
+        out.mkdir(exist_ok=True)
+        paths = self.exporters[fmt](res, out / f"motion.{fmt}", "physics", res.fps)
+        paths = [Path(p) for p in paths]
+        if len(paths) == 1:
+            name, data = paths[0].name, paths[0].read_bytes()
+        else:
+            buf = io.BytesIO()
+            with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+                for p in paths:
+                    z.write(p, p.name)
+            name, data = f"motion_{fmt}.zip", buf.getvalue()
+        (client or self._any_client()).send_file_download(name, data, save_immediately=True)
+
+    def _record(self, client) -> None:
+        """Play the clip once into a .viser recording (viewable offline with viser's player)."""
+        ser = self.server.get_scene_serializer()
+        with self.ui.lock:
+            tr = self.tracks
+            frame0 = self.ui.frame
+            for t in range(tr.n_frames):
+                self.ui.frame = t
+                self.view.show_frame(tr, self.ui, None)
+                ser.insert_sleep(1.0 / max(self.ui.fps, 1.0))
+            self.ui.frame = frame0
+            self.ui.frame_dirty = True
+        (client or self._any_client()).send_file_download("studio_recording.viser", ser.serialize(), save_immediately=True)
+
+    def _any_client(self):
+        return next(iter(self.server.get_clients().values()))
+
+    def _upload(self, client, upload, kind: str) -> None:
+        """Validate an uploaded file before it replaces anything; on failure the old state stays."""
+        if not upload.name:
+            return
+        path = self.session.store_upload(upload.name, upload.content, self.max_upload_bytes)
+        from diffphy_core import video
+
+        if kind == "video":
+            info = video.probe(path)
+            if abs(info.n_frames - self.tracks.n_frames) > 1:
+                raise InputError(upload.name, f"has {info.n_frames} frames but the estimates have {self.tracks.n_frames}.",
+                                 "upload the video the estimates were made from (or new estimates first).")
+            self.session.set_inputs(video_path=path)
+        else:
+            est = load_any_estimates(path)
+            if self.session.video_path is not None:
+                estimates_mod.validate(est, upload.name, video.probe(self.session.video_path).n_frames)
+            npz = path.with_suffix(".npz") if path.suffix != ".npz" else path
+            if npz != path:
+                estimates_mod.save(est, npz)
+            self.session.set_inputs(estimates_path=npz)
+        self._reload(client)
+
+    def _reload(self, client) -> None:
+        tr = core.build_tracks(self.session)
+        with self.ui.lock:
+            self.tracks = tr
+            self.frames.close()
+            self.frames = FrameSource(self.session.video_path, tr.est.image_size)
+            self.ui.frame = 0
+            self.panels.frame.max = max(tr.n_frames - 1, 1)
+            self.panels.frame.value = 0
+            self.panels.bad_from.max = self.panels.bad_to.max = max(tr.n_frames - 1, 0)
+        self._rebuild_all()
+        self.notify(client, "Loaded", f"{tr.n_frames} frames at {tr.est.fps:g} fps.", "green")
+
+    # ------------------------------------------------------------ main loop
+    def tick(self) -> None:
+        ui, p = self.ui, self.panels
+        now = time.time()
+        if ui.playing and now - self._last_advance >= 1.0 / max(ui.fps, 1.0):
+            self._last_advance = now
+            ui.frame = (ui.frame + 1) % self.tracks.n_frames
+            p.frame.value = ui.frame
+            ui.frame_dirty = True
+        with ui.lock:
+            tr = self.tracks
+            scene_dirty, frame_dirty, plots_dirty = ui.scene_dirty, ui.frame_dirty, ui.plots_dirty
+            ui.scene_dirty = ui.frame_dirty = ui.plots_dirty = False
+            run = dataclasses.replace(ui.run, loss_history=list(ui.run.loss_history))
+        if scene_dirty:
+            self.view.set_camera(tr.world_from_camera, tr.est.image_size, tr.est.intrinsics)
+            self.view.set_boxes(self.session.edits.boxes, ui.selected_box)
+            self.view.set_foot_paths(tr, ui)
+        if frame_dirty:
+            img = self._overlay(tr, ui.frame)
+            p.image.image = img
+            self.view.show_frame(tr, ui, img)
+            bad = ui.frame in self.session.edits.bad_frames
+            p.frame_info.content = (f"Frame **{ui.frame}** / {tr.n_frames - 1} · {ui.frame / tr.est.fps:.2f} s"
+                                    + (" · **bad**" if bad else ""))
+        if run.updates != self._run_shown or (not run.running and self._run_shown >= 0):
+            self._show_run(run)
+        if plots_dirty:
+            self._show_plots(tr)
+
+    def _overlay(self, tr: Tracks, t: int) -> np.ndarray:
+        img = self.frames.frame(t)
+        if self.ui.show_keypoints:
+            _, lm2, c2 = tr.est.landmarks()
+            img = draw_points(img, lm2[t], self.frames.scale, KEYPOINT_RGB, valid=c2[t] > 0)
+        if tr.phys_landmarks is not None and self.ui.show_phys:
+            px = core.project_world(tr.world_from_camera, tr.est.intrinsics, tr.phys_landmarks[t])
+            img = draw_points(img, px, self.frames.scale, REPROJECTED_RGB, radius=2)
+        if t in self.session.edits.bad_frames:
+            img = draw_bad_banner(img)
+        return img
+
+    def _show_run(self, run) -> None:
+        p = self.panels
+        self._run_shown = run.updates if run.running else -1
+        if run.n_windows:
+            d = optimize.Settings(**{k: v for k, v in self.session.edits.settings.items() if hasattr(optimize.Settings, k)})
+            per_window = max(d.basin_steps * max(d.iterations, 1), 1)
+            done = run.window + min((run.basin * d.iterations + run.iteration) / per_window, 1.0)
+            p.progress.value = float(np.clip(100.0 * done / run.n_windows, 0, 100)) if run.running else 100.0
+        p.run_info.content = (f"{run.message}  \nloss {run.loss:.4g} · best {run.best_loss:.4g} · "
+                              f"{run.updates} updates")
+        if run.loss_history:
+            h = np.asarray(run.loss_history, float)
+            p.loss_plot.data = (np.arange(len(h), dtype=float), h)
+
+    def _show_plots(self, tr: Tracks) -> None:
+        p = self.panels
+        bad = self.session.bad_mask(tr.n_frames)
+        x = np.arange(tr.n_frames, dtype=float)
+        err = core.per_frame_2d_error_px(tr, bad)
+        skate = core.skate_flags(tr.body, tr.phys_qpos).astype(float) if tr.phys_qpos is not None else np.zeros(tr.n_frames)
+        scale = np.nanmax(err) if np.isfinite(err).any() else 1.0
+        p.frame_plot.data = (x, np.nan_to_num(err), skate * scale, bad.astype(float) * scale)
+        if tr.result is not None and self._metrics_text is not tr.result:
+            rep = core.metrics_report(tr.result, tr.est)
+            p.metrics.content = "```\n" + metrics.format_table(rep) + "\n```"
+            self._metrics_text = tr.result
+
+
+def load_any_estimates(path: Path):
+    """Estimates from any format the importers read: our .npz first, then each importer."""
+    if path.suffix == ".npz":
+        try:
+            return estimates_mod.load(path)
+        except InputError as first:
+            try:
+                from diffphy_core.importers import mediapipe_video
+
+                return mediapipe_video.load_mediapipe_npz(path)
+            except (InputError, ImportError, KeyError):
+                raise first from None
+    if path.suffix == ".json":
+        raise InputError(path, "COCO/OpenPose JSON needs the video's fps and size.",
+                         "upload the video first, or convert it with `diffphy importer` and upload the .npz.")
+    raise InputError(path, f"unknown estimates format '{path.suffix}'.",
+                     "upload a DiffPhy estimates .npz (see README 'Formats'), or convert with `diffphy importer`.")
