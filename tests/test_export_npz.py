@@ -126,3 +126,30 @@ def test_resampled_kinetics_use_the_new_frame_period(tmp_path):
         # frame at i/15 s, window +-1/30 s = 10 steps either side of step 20 i
         w = slice(max(0, 20 * i - 10), min(S, 20 * i + 10))
         assert np.allclose(z["joint_torques_nm"][i], r.joint_torques_nm[w].mean(0))
+
+
+def test_frames_past_a_cancelled_simulation_have_no_kinetics(tmp_path):
+    r = make_result(n_frames=10, steps_per_frame=K)
+    S = 5 * K  # the simulation stopped after 5 frames
+    r.joint_torques_nm = r.joint_torques_nm[:S]
+    r.contact_force_n = r.contact_force_n[:S]
+    r.contact_cop_m = r.contact_cop_m[:S]
+    npz, csv_path = export_npz(r, tmp_path / "c.npz")
+    z = np.load(npz)
+    assert np.all(np.isfinite(z["joint_torques_nm"][:5]))
+    assert np.all(np.isnan(z["joint_torques_nm"][6:])) and np.all(np.isnan(z["contact_force_n"][6:]))
+    # frame 5 (t = 5/30 s) has only the half window before it: steps 45..49
+    assert np.allclose(z["joint_torques_nm"][5], r.joint_torques_nm[45:50].mean(0))
+    with open(csv_path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert rows[9]["r_foot_fz_n"] == "" and rows[9]["root_x_m"] != ""
+
+
+def test_output_rate_above_simulation_rate_takes_the_covering_step(tmp_path):
+    r = make_result(n_frames=4, steps_per_frame=2)  # 60 Hz simulation, steps at 4k/240 s
+    npz, _ = export_npz(r, tmp_path / "hi.npz", fps=240.0)
+    z = np.load(npz)
+    assert len(z["times_s"]) == 13  # 0 .. 3/30 s at 240 fps
+    for i in range(13):
+        # output frame i (t = i/240 s) lies in the step that started at or before it: step i // 4
+        assert np.allclose(z["joint_torques_nm"][i], r.joint_torques_nm[i // 4])

@@ -160,9 +160,10 @@ def step_windows(n_steps: int, sim_dt_s: float, times_s: np.ndarray, fps: float)
     out = []
     for t in times_s:
         idx = np.flatnonzero((starts >= t - h - 1e-12) & (starts < t + h - 1e-12))
-        if idx.size == 0:  # frame rate above the simulation rate: nearest step
-            idx = np.array([int(np.clip(np.rint(t / sim_dt_s), 0, n_steps - 1))])
-        out.append(idx)
+        if idx.size == 0 and n_steps and t <= n_steps * sim_dt_s + 1e-12:
+            # frame rate above the simulation rate: the step that covers t
+            idx = np.array([int(np.clip(np.floor(t / sim_dt_s + 1e-9), 0, n_steps - 1))])
+        out.append(idx)  # empty past the simulated span (a cancelled run): no kinetics there
     return out
 
 
@@ -172,6 +173,7 @@ class FrameKinetics:
 
     joint_torques_nm (N, 48): per ball-joint DoF (3 per joint, JOINTS order, child-body axes);
     contact_force_n (N, C, 3) world frame; contact_cop_m (N, C, 3), NaN in frames without contact.
+    Frames past the simulated steps (a cancelled run) are NaN throughout.
     """
 
     joint_torques_nm: np.ndarray
@@ -190,10 +192,14 @@ def frame_kinetics(result, times_s: np.ndarray, fps: float) -> FrameKinetics:
                          "re-run `diffphy reconstruct` to write a complete result.", "contact_force_n")
     wins = step_windows(S, float(result.sim_dt_s), times_s, fps)
     C = f.shape[1]
-    tau_f = np.stack([tau[w].mean(0) for w in wins])
-    f_f = np.stack([f[w].mean(0) for w in wins])
+    tau_f = np.full((len(wins), tau.shape[1]), np.nan)
+    f_f = np.full((len(wins), C, 3), np.nan)
     cop_f = np.full((len(wins), C, 3), np.nan)
     for i, w in enumerate(wins):
+        if w.size == 0:
+            continue
+        tau_f[i] = tau[w].mean(0)
+        f_f[i] = f[w].mean(0)
         # CoP of the window: average of the steps' CoPs weighted by their normal (vertical) force
         fz = np.clip(f[w, :, 2], 0.0, None)
         ok = np.isfinite(cop[w]).all(-1) & (fz > 0)
