@@ -149,7 +149,7 @@ def test_output_rate_above_simulation_rate_takes_the_covering_step(tmp_path):
     r = make_result(n_frames=4, steps_per_frame=2)  # 60 Hz simulation, steps at 4k/240 s
     npz, _ = export_npz(r, tmp_path / "hi.npz", fps=240.0)
     z = np.load(npz)
-    assert len(z["times_s"]) == 13  # 0 .. 3/30 s at 240 fps
-    for i in range(13):
+    assert len(z["times_s"]) == 25  # 0 .. 3/30 s at 240 fps
+    for i in range(25):
         # output frame i (t = i/240 s) lies in the step that started at or before it: step i // 4
         assert np.allclose(z["joint_torques_nm"][i], r.joint_torques_nm[i // 4])
