@@ -9,7 +9,7 @@ from pathlib import Path
 
 from ..errors import InputError
 from ..export import EXPORTERS
-from ..export.frames import check_fps
+from ..export.frames import check_fps, output_times
 from ..result import ReconstructionResult
 
 #: the file ending each format writes its main file with
@@ -42,7 +42,7 @@ def resolve_format(fmt: str | None, out: Path) -> tuple[str, Path]:
         return fmt, out.with_suffix(SUFFIX[fmt])
     if suffix != SUFFIX[fmt]:
         raise InputError(out, f"ends in '{out.suffix}' but --format {fmt} writes a '{SUFFIX[fmt]}' file.",
-                         f"name the output ...{SUFFIX[fmt]} or pick the format that matches.", "--out")
+                         f"name the output {out.stem}{SUFFIX[fmt]}, or pick the format that matches.", "--out")
     return fmt, out
 
 
@@ -55,7 +55,8 @@ def run(args) -> int:
     except OSError as e:
         raise InputError(out, f"cannot be written ({e.strerror or e}).",
                          "choose a folder you can write to, with free space.", "--out") from None
-    print(f"exported {args.source} track of {res.n_frames} frames at {res.fps:g} fps as {fmt}:")
+    n_out = len(output_times(res.n_frames, res.fps, fps))
+    print(f"exported the {args.source} track ({n_out} frames at {fps or res.fps:g} fps) as {fmt}:")
     for f in files:
         print(f"  {f}")
     return 0
