@@ -1,7 +1,8 @@
 """BVH export of a track on our skeleton (pelvis root, 16 joints), y up, metres.
 
 Axes: BVH (X, Y, Z) = our world's (y, z, x), i.e. Y up, the character faces +Z, +X is its left —
-what Blender's BVH importer (forward -Z, up Y) turns back into a z-up scene. Channels: root
+what Blender's BVH importer (forward -Z, up Y) turns back into a z-up scene: Blender (X, Y, Z) =
+our (y, -x, z), upright and facing Blender's front view (-Y); a rotation, never a mirror. Channels: root
 `Xposition Yposition Zposition Zrotation Xrotation Yrotation`, joints `Zrotation Xrotation Yrotation`,
 degrees; a joint's local rotation is R = Rz(z) Rx(x) Ry(y) (the channel order, applied to column
 vectors), as the BVH convention and Blender read it. Root position channels are the pelvis
