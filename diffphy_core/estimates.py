@@ -142,6 +142,14 @@ def _scalar(raw, key, path, kind=float):
     return v
 
 
+def _float_array(raw, key, path):
+    """raw[key] as float64; a non-numeric dtype (strings, objects, complex) is the user's error."""
+    a = np.asarray(raw[key])
+    if a.dtype.kind not in "biuf":
+        raise InputError(path, f"expected numbers, found dtype {a.dtype}.", f"store '{key}' as a numeric array.", key)
+    return a.astype(np.float64)
+
+
 def from_dict(raw: dict, path="<estimates>", n_video_frames: int | None = None) -> KinematicEstimates:
     missing = [k for k in REQUIRED if k not in raw]
     if missing:
@@ -153,20 +161,20 @@ def from_dict(raw: dict, path="<estimates>", n_video_frames: int | None = None) 
         raise InputError(path, f"unknown keypoint convention {conv!r}.",
                          f"use one of {sorted(skeleton.CONVENTION_NAMES)}.", "convention")
     fps = _scalar(raw, "fps", path)
-    size = np.asarray(raw["image_size"]).reshape(-1)
+    size = _float_array(raw, "image_size", path).reshape(-1)
     if size.shape != (2,) or not np.all(np.isfinite(size.astype(float))) or np.any(size <= 0):
         raise InputError(path, f"expected (2,) positive width, height in pixels, found {size!r}.",
                          "store image_size = [width, height].", "image_size")
     w, h = int(size[0]), int(size[1])
     est = KinematicEstimates(
         fps=fps, image_size=(w, h),
-        intrinsics=np.asarray(raw["intrinsics"], np.float64).reshape(-1) if "intrinsics" in raw
+        intrinsics=_float_array(raw, "intrinsics", path).reshape(-1) if "intrinsics" in raw
         else camera.default_intrinsics(w, h),
         convention=conv,
-        keypoints_2d=np.asarray(raw["keypoints_2d"], np.float64),
-        confidence_2d=np.asarray(raw["confidence_2d"], np.float64),
-        joints_3d=np.asarray(raw["joints_3d"], np.float64),
-        joint_rotations=np.asarray(raw["joint_rotations"], np.float64) if "joint_rotations" in raw else None,
+        keypoints_2d=_float_array(raw, "keypoints_2d", path),
+        confidence_2d=_float_array(raw, "confidence_2d", path),
+        joints_3d=_float_array(raw, "joints_3d", path),
+        joint_rotations=_float_array(raw, "joint_rotations", path) if "joint_rotations" in raw else None,
         subject_height_m=_scalar(raw, "subject_height_m", path) if "subject_height_m" in raw else None,
         subject_mass_kg=_scalar(raw, "subject_mass_kg", path) if "subject_mass_kg" in raw else None,
         bad_frames=np.asarray(raw["bad_frames"]).astype(bool) if "bad_frames" in raw else None,
@@ -200,6 +208,9 @@ def validate(est: KinematicEstimates, path="<estimates>", n_video_frames: int | 
     if np.any(np.isinf(kp)) or np.any(np.isinf(est.joints_3d)):
         raise InputError(path, "contains infinite values.", "mark undetected keypoints with NaN, not inf.",
                          "keypoints_2d" if np.any(np.isinf(kp)) else "joints_3d")
+    if np.any(np.isinf(est.confidence_2d)):
+        raise InputError(path, "contains infinite confidences.", "store confidences in [0, 1] (0 or NaN = not detected).",
+                         "confidence_2d")
     c = est.confidence_2d[np.isfinite(est.confidence_2d)]
     if c.size and (c.min() < 0 or c.max() > 1.0 + 1e-6):
         raise InputError(path, f"confidences must lie in [0, 1], found [{c.min():.3g}, {c.max():.3g}].",
