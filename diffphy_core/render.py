@@ -202,6 +202,8 @@ def write_video(path, frames, fps: float) -> int:
             if writer is None:
                 h, w = fr.shape[:2]
                 writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
+                if not writer.isOpened():
+                    raise OSError(f"OpenCV could not open {path} for writing (mp4v)")
             writer.write(cv2.cvtColor(fr, cv2.COLOR_RGB2BGR))
             n += 1
     finally:

@@ -50,13 +50,14 @@ def test_demo_writes_loadable_estimates_and_ground_truth(demo_dir):
 
 
 def test_same_seed_gives_identical_arrays(demo_dir, tmp_path):
-    synth.make_demo(tmp_path / "a", seed=3, seconds=SECONDS, video=False)
+    synth.make_demo(tmp_path / "a", seed=3, seconds=SECONDS)
     synth.make_demo(tmp_path / "b", seed=4, seconds=SECONDS, video=False)
     for name in ("estimates.npz", "ground_truth.npz"):
         with np.load(demo_dir / name) as x, np.load(tmp_path / "a" / name) as y:
             assert sorted(x.files) == sorted(y.files)
             for k in x.files:
                 np.testing.assert_array_equal(x[k], y[k], err_msg=f"{name}:{k}")
+    assert (demo_dir / "video.mp4").read_bytes() == (tmp_path / "a" / "video.mp4").read_bytes()
     with np.load(demo_dir / "estimates.npz") as x, np.load(tmp_path / "b" / "estimates.npz") as y:
         assert not np.array_equal(np.nan_to_num(x["joints_3d"]), np.nan_to_num(y["joints_3d"]))
     with np.load(demo_dir / "ground_truth.npz") as x, np.load(tmp_path / "b" / "ground_truth.npz") as y:
