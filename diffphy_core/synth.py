@@ -362,8 +362,8 @@ class ErrorParams:
 
     jitter_3d_m: float = 0.012  # iid Gaussian σ per axis of each 3D keypoint, per frame (camera frame)
     jitter_2d_px: float = 2.5  # iid Gaussian σ per axis of each visible 2D keypoint, per frame
-    depth_bias_frac: float = 0.03  # σ of the per-clip error of the body's distance, as a fraction of it
-    #                                (Gaussian truncated at ±2σ: a 1.75 m person 4 m away is off by <= 24 cm)
+    depth_bias_frac: float = 0.02  # σ of the per-clip error of the body's distance, as a fraction of it
+    #                                (Gaussian truncated at ±2σ: a person 4 m away is off by <= 16 cm)
     depth_walk_frac_per_sqrt_s: float = 0.02  # random-walk σ of that fraction after 1 s (grows as √t)
     drift_m_per_s: float = 0.03  # constant horizontal drift speed of the whole body, random direction
     float_m: float = 0.03  # σ of a smooth vertical world offset (> 0 floats, < 0 penetrates)
