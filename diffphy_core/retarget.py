@@ -1,0 +1,352 @@
+"""Retargeting: 3D landmarks (T, 22, 3) -> poses on our skeleton (T, 71), and pose velocities.
+
+`solve_ik` is a batched Levenberg-Marquardt over all frames at once, float64. Per frame the pose is
+the root position (m), the root quaternion and 16 joint quaternions; each step perturbs every
+rotation on the right, q <- q (x) exp(delta), so the Jacobians are plain geometry (a point moved by a
+rotation about a body axis) and need no automatic differentiation. The cost per frame is
+
+    sum_l w_l |x_l(q) - y_l|^2                      landmarks, metres^2
+  + sum_d reg_d r_d^2                               pull unobservable DoF (twists, wrists) to rest
+  + limit_weight * sum_d violation_d^2              soft anatomical limits on r = log(q), radians^2
+  + smooth_weight * sum_{t' = t +- 1} |log(q_t'^-1 q_t)|^2 + |p_t - p_t'|^2   temporal smoothness
+
+with r the joint rotation vectors (the components `skeleton.JOINT_LIMITS_RAD` bounds).
+Smoothness couples frames; it is handled block-Jacobi style: each round solves every frame with its
+neighbours from the previous round held fixed.
+
+Why numpy and not a jitted JAX solver: the same LM in JAX (jacfwd through forward kinematics) took
+30-110 s to compile on 2 CPU cores; the analytic version needs no compile and retargets a 300-frame
+clip in about a second.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from . import body, quat, skeleton
+from .errors import InputError
+
+CHUNK = 256  # frames per batched solve; bounds the Jacobian's memory (CHUNK x 270 x 54 doubles)
+N_VARS = 6 + 3 * skeleton.N_JOINTS  # root position, root rotation increment, joint rotation increments
+_NQ = 7 + 4 * skeleton.N_JOINTS
+_LM = {n: i for i, n in enumerate(skeleton.LANDMARKS)}
+_J = {n: i for i, n in enumerate(skeleton.JOINTS)}
+
+
+def _ancestors() -> np.ndarray:
+    """(22, 17) 1 where body b is the landmark's body or one of its ancestors."""
+    A = np.zeros((skeleton.N_LANDMARKS, len(skeleton.BODIES)))
+    for li, b in enumerate(skeleton.LANDMARK_BODY_INDEX):
+        while b >= 0:
+            A[li, b] = 1.0
+            b = skeleton.PARENT_INDEX[b]
+    return A
+
+
+_ANCESTOR = _ancestors()
+
+
+@dataclasses.dataclass(frozen=True)
+class IKWeights:
+    """Cost weights of `solve_ik`. Landmark errors are in metres and weighted by the confidences,
+    so a regulariser weight of 1e-4 makes 1 rad of deviation cost as much as 1 cm of error."""
+
+    rest_reg: float = 1e-4  # every joint DoF, towards the rest pose
+    unobservable_reg: float = 1e-2  # wrists and forearm twist: no landmark beyond the wrist sees them
+    limit_weight: float = 1.0  # per rad^2 of limit violation
+    smooth_weight: float = 1e-4  # per rad^2 / m^2 of change between consecutive frames
+
+    def reg_vector(self) -> np.ndarray:
+        """(48,) per-DoF regulariser weights in JOINTS order, 3 components each."""
+        reg = np.full((skeleton.N_JOINTS, 3), self.rest_reg)
+        for side in "lr":
+            reg[_J[f"{side}_wrist"], :] = self.unobservable_reg
+            reg[_J[f"{side}_elbow"], 2] = self.unobservable_reg  # twist about the forearm axis
+        return reg.reshape(-1)
+
+
+# ---------------------------------------------------------------- LM core (numpy, batched)
+def _hat(v):
+    """(..., 3) -> (..., 3, 3) cross-product matrices."""
+    z = np.zeros(v.shape[:-1])
+    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1),
+                     np.stack([v[..., 2], z, -v[..., 0]], -1),
+                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+
+
+def _right_jacobian_inv(phi):
+    """(..., 3) rotation vectors -> (..., 3, 3) d log(exp(phi) exp(delta)) / d delta at delta = 0."""
+    th = np.linalg.norm(phi, axis=-1)
+    th_c = np.clip(th, 1e-6, np.pi - 1e-3)
+    coef = np.where(th < 1e-4, 1.0 / 12.0,
+                    1.0 / th_c ** 2 - (1.0 + np.cos(th_c)) / (2.0 * th_c * np.sin(th_c)))
+    K = _hat(phi)
+    return np.eye(3) + 0.5 * K + coef[..., None, None] * (K @ K)
+
+
+class _Problem:
+    """Fixed data of one chunk: targets, weights, neighbours, weights of the cost terms."""
+
+    def __init__(self, shape, target, sqrt_w, nb_prev, nb_next, reg_w, limits, limit_w, smooth_w):
+        self.shape, self.target, self.sqrt_w = shape, target, sqrt_w
+        self.nb = [n for n in (nb_prev, nb_next) if n is not None]  # (pos (C,3), quats (C,17,4), has (C,))
+        self.sqrt_reg = np.sqrt(reg_w)
+        self.limits = limits
+        self.sqrt_lim = np.sqrt(limit_w)
+        self.sqrt_sm = np.sqrt(smooth_w)
+
+    def residual(self, pos, quats, jacobian=False):
+        """pos (C, 3), quats (C, 17, 4) (root first) -> residuals (C, R) [, Jacobian (C, R, 54)]."""
+        C = pos.shape[0]
+        body_pos, body_quat, lm = body.forward_kinematics(self.shape, pos, quats[:, 0], quats[:, 1:])
+        sw = self.sqrt_w[..., None]
+        res = [(sw * (lm - self.target)).reshape(C, -1)]
+        rv = quat.log(quats[:, 1:])  # (C, 16, 3)
+        r_flat = rv.reshape(C, -1)
+        res.append(self.sqrt_reg * r_flat)
+        lo, hi = self.limits[:, 0], self.limits[:, 1]
+        res.append(self.sqrt_lim * (np.maximum(lo - r_flat, 0.0) + np.maximum(r_flat - hi, 0.0)))
+        for nb_pos, nb_quat, has in self.nb:
+            s = (self.sqrt_sm * has)[:, None]
+            res.append(s * (pos - nb_pos))
+            res.append(s * quat.log(quat.mul(quat.conj(nb_quat), quats)).reshape(C, -1))
+        r = np.concatenate(res, -1)
+        if not jacobian:
+            return r
+        nb_ = len(skeleton.BODIES)
+        J = np.zeros((C, r.shape[1], N_VARS))
+        # landmarks: a rotation about body b's axis k moves every point below b by R_b e_k x (x - p_b)
+        R = quat.to_matrix(body_quat)  # (C, 17, 3, 3), columns = body axes in the world
+        lever = lm[:, :, None, :] - body_pos[:, None, :, :]  # (C, 22, 17, 3)
+        axes = np.swapaxes(R, -1, -2)  # (C, 17, k, 3)
+        d = np.cross(axes[:, None, :, :, :], lever[:, :, :, None, :])  # (C, 22, 17, k, 3)
+        d = d * (_ANCESTOR[None, :, :, None, None] * self.sqrt_w[:, :, None, None, None])
+        nl = skeleton.N_LANDMARKS
+        J[:, :3 * nl, 3:] = np.transpose(d, (0, 1, 4, 2, 3)).reshape(C, 3 * nl, 3 * nb_)
+        J[:, :3 * nl, :3] = np.tile(np.eye(3), (nl, 1))[None] * np.repeat(self.sqrt_w, 3, 1)[..., None]
+        # joint rotation vectors: d r / d delta is the inverse right Jacobian, per joint
+        Jr = _right_jacobian_inv(rv)  # (C, 16, 3, 3)
+        row = 3 * nl
+        nj = skeleton.N_JOINTS
+        blocks = np.zeros((C, 3 * nj, 3 * nj))
+        for j in range(nj):
+            blocks[:, 3 * j:3 * j + 3, 3 * j:3 * j + 3] = Jr[:, j]
+        J[:, row:row + 3 * nj, 6:] = self.sqrt_reg[None, :, None] * blocks
+        row += 3 * nj
+        active = np.where(r_flat < lo, -1.0, 0.0) + np.where(r_flat > hi, 1.0, 0.0)
+        J[:, row:row + 3 * nj, 6:] = (self.sqrt_lim * active)[..., None] * blocks
+        row += 3 * nj
+        for nb_pos, nb_quat, has in self.nb:
+            s = (self.sqrt_sm * has)[:, None, None]
+            J[:, row:row + 3, :3] = s * np.eye(3)
+            row += 3
+            rel = quat.log(quat.mul(quat.conj(nb_quat), quats))  # (C, 17, 3)
+            Jn = _right_jacobian_inv(rel)
+            for b in range(nb_):
+                J[:, row + 3 * b:row + 3 * b + 3, 3 + 3 * b:6 + 3 * b] = s * Jn[:, b]
+            row += 3 * nb_
+        return r, J
+
+
+def _apply(pos, quats, dx):
+    dpos = dx[:, :3]
+    dq = quat.exp(dx[:, 3:].reshape(dx.shape[0], -1, 3))
+    return pos + dpos, quat.normalize(quat.mul(quats, dq))
+
+
+def _levenberg_marquardt(problem: _Problem, pos, quats, n_iter: int):
+    """n_iter LM steps for every frame at once (each with its own damping). Returns pos, quats, cost (C,)."""
+    C = pos.shape[0]
+    lam = np.full(C, 1e-3)
+    cost = np.sum(problem.residual(pos, quats) ** 2, -1)
+    eye = np.eye(N_VARS)
+    for _ in range(n_iter):
+        r, J = problem.residual(pos, quats, jacobian=True)
+        Jt = np.swapaxes(J, 1, 2)
+        H = Jt @ J
+        g = (Jt @ r[..., None])[..., 0]
+        diag = np.diagonal(H, axis1=1, axis2=2)
+        A = H + (lam[:, None] * (diag + 1e-9))[..., None] * eye
+        dx = -np.linalg.solve(A, g[..., None])[..., 0]
+        pos_n, quats_n = _apply(pos, quats, dx)
+        cost_n = np.sum(problem.residual(pos_n, quats_n) ** 2, -1)
+        ok = cost_n < cost
+        pos = np.where(ok[:, None], pos_n, pos)
+        quats = np.where(ok[:, None, None], quats_n, quats)
+        cost = np.where(ok, cost_n, cost)
+        lam = np.clip(np.where(ok, lam * 0.3, lam * 5.0), 1e-9, 1e9)
+    return pos, quats, cost
+
+
+# ---------------------------------------------------------------- initialisation (numpy)
+def _root_from_landmarks(landmarks: np.ndarray, w: np.ndarray):
+    """Root position (T, 3) and orientation (T, 4) from the hip and shoulder lines.
+
+    The body's y axis (left) follows the right-to-left hip line (else the shoulder line), z (up)
+    the pelvis-to-shoulders direction made orthogonal to it. Frames where these are not visible
+    take the nearest frame that has them; a clip with none starts upright at its landmarks' mean.
+    """
+    T = landmarks.shape[0]
+    ok = w > 0
+
+    def pt(name):
+        return landmarks[:, _LM[name]], ok[:, _LM[name]]
+
+    lh, lh_ok = pt("l_hip")
+    rh, rh_ok = pt("r_hip")
+    ls, ls_ok = pt("l_shoulder")
+    rs, rs_ok = pt("r_shoulder")
+    pel, pel_ok = pt("pelvis")
+    hips = lh_ok & rh_ok
+    shoulders = ls_ok & rs_ok
+    y = np.where(hips[:, None], lh - rh, ls - rs)
+    y_ok = hips | shoulders
+    pelvis = np.where(pel_ok[:, None], pel, 0.5 * (lh + rh))
+    pelvis_ok = pel_ok | hips
+    up = 0.5 * (ls + rs) - pelvis
+    up_ok = shoulders & pelvis_ok
+    yn = np.linalg.norm(y, axis=-1, keepdims=True)
+    y = y / np.maximum(yn, 1e-9)
+    z = up - np.sum(up * y, -1, keepdims=True) * y
+    zn = np.linalg.norm(z, axis=-1, keepdims=True)
+    z = z / np.maximum(zn, 1e-9)
+    x = np.cross(y, z)
+    R = np.stack([x, y, z], -1)
+    rot_ok = y_ok & up_ok & (yn[:, 0] > 1e-3) & (zn[:, 0] > 1e-3)
+
+    any_lm = ok.any(1)
+    mean_lm = np.where(any_lm[:, None], np.nansum(np.where(ok[..., None], landmarks, 0.0), 1)
+                       / np.maximum(ok.sum(1), 1)[:, None], 0.0)
+    pos = np.where(pelvis_ok[:, None], pelvis, mean_lm)
+    pos_ok = pelvis_ok | any_lm
+    q = quat.identity((T,))
+    if rot_ok.any():
+        q[rot_ok] = quat.from_matrix(R[rot_ok])
+    frames = np.arange(T)
+    for valid, arr in ((rot_ok, q), (pos_ok, pos)):
+        if valid.any() and not valid.all():
+            src = np.flatnonzero(valid)
+            nearest = src[np.abs(frames[:, None] - src[None]).argmin(1)]
+            arr[~valid] = arr[nearest[~valid]]
+    return pos, quat.continuous(q)
+
+
+def _validate(landmarks, weights, init_qpos):
+    lm = np.asarray(landmarks, dtype=np.float64)
+    if lm.ndim != 3 or lm.shape[1:] != (skeleton.N_LANDMARKS, 3):
+        raise InputError(None, f"landmarks must have shape (T, {skeleton.N_LANDMARKS}, 3), found {lm.shape}.",
+                         "map keypoints with skeleton.to_landmarks first.", "landmarks")
+    w = np.asarray(weights, dtype=np.float64)
+    if w.shape != lm.shape[:2]:
+        raise InputError(None, f"weights must have shape {lm.shape[:2]}, found {w.shape}.",
+                         "give one confidence per frame and landmark.", "weights")
+    if np.any(w < 0):
+        raise InputError(None, "weights must be >= 0.", "use confidences in [0, 1].", "weights")
+    w = np.where(np.isfinite(w) & np.isfinite(lm).all(-1), w, 0.0)
+    lm = np.where(w[..., None] > 0, lm, 0.0)
+    if init_qpos is not None:
+        init_qpos = np.asarray(init_qpos, dtype=np.float64)
+        if init_qpos.shape != (lm.shape[0], 7 + 4 * skeleton.N_JOINTS) or not np.isfinite(init_qpos).all():
+            raise InputError(None, f"init_qpos must be finite with shape ({lm.shape[0]}, 71), found {init_qpos.shape}.",
+                             "pass None to initialise from the landmarks.", "init_qpos")
+    return lm, w, init_qpos
+
+
+# ---------------------------------------------------------------- public API
+def solve_ik(shape: body.BodyShape, landmarks, weights, init_qpos=None, iterations: int = 30,
+             weights_cfg: IKWeights = IKWeights(), smooth_rounds: int = 2) -> np.ndarray:
+    """Poses (T, 71) whose landmarks best match the given ones (any frame; usually the camera's).
+
+    landmarks (T, 22, 3) m in skeleton.LANDMARKS order; weights (T, 22) >= 0 (confidences).
+    NaN landmarks and weight-0 landmarks are ignored. init_qpos (T, 71) optional starting poses;
+    without it the root starts from the hip and shoulder lines (any yaw) and the joints at rest,
+    and every frame gets a second try warm-started from the previous frame's solution (the lower
+    cost wins). iterations: LM steps of the first round; each of the `smooth_rounds` later rounds
+    (temporal smoothness on) runs half as many.
+    Returns qpos (T, 71): root position (m), root quaternion, 16 joint quaternions (w-x-y-z).
+    """
+    lm, w, init_qpos = _validate(landmarks, weights, init_qpos)
+    T = lm.shape[0]
+    nj = skeleton.N_JOINTS
+    if T == 0:
+        return np.zeros((0, _NQ))
+    if init_qpos is None:
+        pos, root_q = _root_from_landmarks(lm, w)
+        quats = np.concatenate([root_q[:, None], quat.identity((T, nj))], 1)
+    else:
+        pos = init_qpos[:, :3].copy()
+        quats = quat.normalize(np.concatenate([init_qpos[:, 3:7][:, None], init_qpos[:, 7:].reshape(T, nj, 4)], 1))
+    sqrt_w = np.sqrt(w)
+    reg_w = weights_cfg.reg_vector()
+    limits = skeleton.joint_limits_array().reshape(-1, 2)
+    frame = np.arange(T)
+
+    def run_round(pos, quats, smooth_w, n_iter):
+        nb_prev = nb_next = None
+        if smooth_w > 0:
+            nb_prev = (pos[np.maximum(frame - 1, 0)], quats[np.maximum(frame - 1, 0)], (frame > 0) * 1.0)
+            nb_next = (pos[np.minimum(frame + 1, T - 1)], quats[np.minimum(frame + 1, T - 1)], (frame < T - 1) * 1.0)
+        out_p, out_q, out_c = [], [], []
+        for c in range(0, T, CHUNK):
+            sl = slice(c, c + CHUNK)
+            cut = (lambda n: None if n is None else tuple(a[sl] for a in n))  # noqa: E731
+            problem = _Problem(shape, lm[sl], sqrt_w[sl], cut(nb_prev), cut(nb_next), reg_w, limits,
+                               weights_cfg.limit_weight, smooth_w)
+            p, q, cost = _levenberg_marquardt(problem, pos[sl], quats[sl], n_iter)
+            out_p.append(p)
+            out_q.append(q)
+            out_c.append(cost)
+        return np.concatenate(out_p), np.concatenate(out_q), np.concatenate(out_c)
+
+    pos, quats, cost = run_round(pos, quats, 0.0, int(iterations))
+    if T > 1 and init_qpos is None:
+        # frames stuck in a poor local minimum (a limb folded the wrong way, a flipped torso) get a
+        # second try from the previous frame's pose, at their own root position
+        prev = np.maximum(frame - 1, 0)
+        pos2, quats2, cost2 = run_round(pos, quats[prev], 0.0, int(iterations))
+        better = cost2 < cost - 1e-12
+        pos = np.where(better[:, None], pos2, pos)
+        quats = np.where(better[:, None, None], quats2, quats)
+    if weights_cfg.smooth_weight > 0 and T > 1:
+        for _ in range(smooth_rounds):
+            pos, quats, _ = run_round(pos, quats, weights_cfg.smooth_weight, max(1, int(iterations) // 2))
+    # joint quaternions as exp of their rotation vectors (w >= 0), the root continuous in time
+    jq = quat.exp(quat.log(quats[:, 1:]))
+    root_q = quat.continuous(quats[:, 0])
+    return np.concatenate([pos, root_q, jq.reshape(T, -1)], -1)
+
+
+def landmark_error_m(shape: body.BodyShape, qpos: np.ndarray, landmarks, weights) -> np.ndarray:
+    """(T, 22) distance (m) between the pose's landmarks and the given ones; NaN where weight 0."""
+    qpos = np.asarray(qpos, np.float64)
+    T = qpos.shape[0]
+    _, _, lm = body.forward_kinematics(shape, qpos[:, :3], qpos[:, 3:7], qpos[:, 7:].reshape(T, -1, 4))
+    err = np.linalg.norm(lm - np.asarray(landmarks, np.float64), axis=-1)
+    return np.where(np.asarray(weights) > 0, err, np.nan)
+
+
+def finite_difference_qvel(qpos, dt_s: float) -> np.ndarray:
+    """(T, 71) poses -> (T, 54) MuJoCo velocities by central differences (one-sided at the ends).
+
+    Layout as MuJoCo's free root + ball joints: root linear velocity (m/s, world frame), root
+    angular velocity (rad/s, body frame), 16 x 3 joint angular velocities (rad/s, child frame).
+    Rotations differ by log(q_a^-1 q_b), the shortest rotation, as mj_differentiatePos does.
+    """
+    qpos = np.asarray(qpos, dtype=np.float64)
+    if qpos.ndim != 2 or qpos.shape[1] != 7 + 4 * skeleton.N_JOINTS:
+        raise InputError(None, f"qpos must have shape (T, 71), found {qpos.shape}.", "pass poses from solve_ik.", "qpos")
+    if not dt_s > 0:
+        raise InputError(None, f"dt_s must be > 0, found {dt_s}.", "pass 1 / fps.", "dt_s")
+    T = qpos.shape[0]
+    if T < 2:
+        return np.zeros((T, 6 + 3 * skeleton.N_JOINTS))
+    ia = np.concatenate([[0], np.arange(T - 2), [T - 2]])
+    ib = np.concatenate([[1], np.arange(2, T), [T - 1]])
+    span = (ib - ia)[:, None] * dt_s
+    a, b = qpos[ia], qpos[ib]
+    lin = (b[:, :3] - a[:, :3]) / span
+    qa = np.concatenate([a[:, 3:7][:, None], a[:, 7:].reshape(T, -1, 4)], 1)
+    qb = np.concatenate([b[:, 3:7][:, None], b[:, 7:].reshape(T, -1, 4)], 1)
+    ang = quat.log(quat.mul(quat.conj(qa), qb)) / span[:, None]
+    return np.concatenate([lin, ang.reshape(T, -1)], -1)
