@@ -1,0 +1,60 @@
+"""The paper's losses (eqs. 5-9), pure and jit-able. Shapes: F frames, J joints, L landmarks.
+
+L = w_r L_r + w_j L_j + w_i L_i + w_l L_l (paper weights 10, 0.1, 0.01, 0.01).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+
+from . import camera, quat
+
+
+@dataclasses.dataclass(frozen=True)
+class LossWeights:
+    root: float = 10.0
+    joint: float = 0.1
+    image: float = 0.01
+    limit: float = 0.01
+
+
+def root_loss(root_sim_m, root_kin_m):
+    """L_r: mean over frames of the squared distance (m^2) of simulated to kinematic pelvis, (F, 3)."""
+    return jnp.mean(jnp.sum((root_sim_m - root_kin_m) ** 2, -1))
+
+
+def joint_loss(quat_sim, quat_kin, frame_mask):
+    """L_j: mean over good frames and joints of arccos(|q·q̄|) (radians; half the rotation angle).
+
+    Written as atan2(|v|, |w|) of q_sim^-1 ⊗ q̄, which equals arccos(|q·q̄|) for unit quaternions and
+    keeps a finite gradient at zero error. quat_* (F, J, 4); frame_mask (F,) 1 = use the frame.
+    """
+    r = quat.mul(quat.conj(quat_sim), quat_kin)
+    ang = jnp.arctan2(quat.safe_norm(r[..., 1:]), jnp.abs(r[..., 0]))
+    w = frame_mask[:, None] * jnp.ones_like(ang)
+    return jnp.sum(ang * w) / jnp.maximum(jnp.sum(w), 1.0)
+
+
+def image_loss(landmarks_world_m, keypoints_px, confidence, frame_mask, camera_from_world, intrinsics):
+    """L_i: confidence-weighted mean squared pixel distance of the projected simulated landmarks
+    (F, L, 3) to the 2D keypoints (F, L, 2); confidence (F, L) in [0, 1] (0 where undetected)."""
+    pc = landmarks_world_m @ camera_from_world[:3, :3].T + camera_from_world[:3, 3]
+    px = camera.project(pc, intrinsics)
+    c = confidence * frame_mask[:, None]
+    d2 = jnp.sum((px - jnp.nan_to_num(keypoints_px)) ** 2, -1)
+    return jnp.sum(c * d2) / jnp.maximum(jnp.sum(c), 1e-9)
+
+
+def limit_loss(joint_quats, limits_rad):
+    """L_l: mean squared violation (rad^2) of per-joint limits on the rotation-vector components.
+
+    joint_quats (F, 16, 4); limits_rad (16, 3, 2) lower/upper."""
+    rv = quat.log(joint_quats)
+    lo, hi = limits_rad[..., 0], limits_rad[..., 1]
+    v = jnp.maximum(lo - rv, 0.0) + jnp.maximum(rv - hi, 0.0)
+    return jnp.mean(v ** 2)
+
+
+def total_loss(terms: dict, w: LossWeights):
+    return w.root * terms["root"] + w.joint * terms["joint"] + w.image * terms["image"] + w.limit * terms["limit"]

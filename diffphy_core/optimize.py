@@ -1,0 +1,260 @@
+"""Windowed Basin-BFGS over PD targets and the initial state (paper §3.4-3.6).
+
+Each window covers F frames (window_steps rounded to whole frames). Variables per window:
+  - PD-target offsets at every video frame (F+1 knots x 16 joints x 3, radians) from the kinematic
+    joint rotations; linearly interpolated to the simulation steps between frames. One knot per
+    frame instead of per step keeps BFGS's dense inverse Hessian small (48 (F+1) + 108 variables
+    instead of 48 S) while the targets stay far smoother than the PD response time.
+  - initial-state offsets: root position (3, m), root and joint rotations (3 + 48, rad), and
+    velocities (54) from the kinematic pose and its finite-difference velocity.
+Windows run in order; window k > 0 starts from the simulated state of window k-1 at its first frame
+(its initial state is not a variable), so the stitched motion is one continuous simulation with
+no seam. Overlapping windows give each window a look-ahead past the join.
+Local search: scipy BFGS; global: basin hopping with the Metropolis criterion (own loop, so progress
+and cancel reach every evaluation).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Callable
+
+import numpy as np
+
+from . import quat, skeleton
+from .errors import Cancelled
+from .losses import LossWeights
+
+
+@dataclasses.dataclass
+class Settings:
+    """Reconstruction settings; defaults are the paper's (METHOD.md)."""
+
+    window_steps: int = 960  # simulation steps per window (rounded down to whole frames)
+    overlap_frames: int = 4  # look-ahead of each window past the next window's start
+    basin_steps: int = 5  # local searches per window (basin hopping)
+    iterations: int = 50  # BFGS iterations per local search
+    sim_dt_s: float = 0.001  # simulation step (adjusted so a frame is a whole number of steps)
+    kp: float = 200.0
+    kd: float = 5.0
+    w_root: float = 10.0
+    w_joint: float = 0.1
+    w_image: float = 0.01
+    w_limit: float = 0.01
+    seed: int = 0
+    basin_stepsize_rad: float = 0.05  # std of the basin-hopping perturbation of the PD targets
+    basin_temperature: float = 0.05  # Metropolis temperature, relative to the current loss
+    solver_iterations: int = 4
+
+    def weights(self) -> LossWeights:
+        return LossWeights(self.w_root, self.w_joint, self.w_image, self.w_limit)
+
+
+@dataclasses.dataclass
+class Progress:
+    window: int  # 0-based
+    n_windows: int
+    basin: int  # 0-based local search in this window
+    iteration: int  # BFGS iteration within the basin
+    evaluations: int  # loss evaluations in this window so far
+    loss: float  # loss of the latest evaluation
+    best_loss: float  # best loss of this window so far
+    qpos_frames: np.ndarray | None  # (T, 71) best motion so far for the whole clip (kinematic past it)
+    elapsed_s: float = 0.0
+
+
+@dataclasses.dataclass
+class WindowPlan:
+    steps_per_frame: int
+    dt_s: float
+    frames: int  # F: frames per window after its first
+    starts: list[int]  # first frame of each window
+
+
+def plan_windows(n_frames: int, fps: float, settings: Settings) -> WindowPlan:
+    n = max(1, int(round(1.0 / (fps * settings.sim_dt_s))))
+    dt = 1.0 / (fps * n)
+    F = max(1, settings.window_steps // n)
+    F = min(F, n_frames - 1)
+    stride = max(1, F - settings.overlap_frames)
+    starts = list(range(0, max(1, n_frames - 1 - F) + 1, stride))
+    if starts[-1] + F < n_frames - 1:
+        starts.append(n_frames - 1 - F)
+    return WindowPlan(n, dt, F, starts)
+
+
+class WindowObjective:
+    """Compiled loss + gradient of one window; reused for every window of a clip (same shapes)."""
+
+    def __init__(self, setup, settings: Settings, plan: WindowPlan):
+        import jax
+        import jax.numpy as jnp
+
+        from . import body as body_mod
+        from . import losses, sim
+
+        jax.config.update("jax_enable_x64", True)
+        self.setup, self.settings, self.plan = setup, settings, plan
+        self.options = sim.SimOptions(dt_s=plan.dt_s, kp=settings.kp, kd=settings.kd,
+                                      solver_iterations=settings.solver_iterations)
+        self.model = sim.build_model(setup.body, setup.scene, self.options)
+        self.rollout = sim.MjxRollout(self.model, self.options)
+        F, n = plan.frames, plan.steps_per_frame
+        self.n_knot = (F + 1) * 48
+        self.n_vars = self.n_knot + 108
+        shape = setup.body
+        limits = jnp.asarray(skeleton.joint_limits_array())
+        cfw = jnp.asarray(setup.scene.camera_from_world)
+        K = jnp.asarray(setup.intrinsics)
+        w = settings.weights()
+
+        def window_loss(x, base_q0, base_v0, free_init, kin_q, kp2d, conf, mask):
+            xk = x[: self.n_knot].reshape(F + 1, 16, 3)
+            xi = x[self.n_knot:] * free_init
+            dq, dv = xi[:54], xi[54:]
+            q0 = jnp.concatenate([
+                base_q0[:3] + dq[:3],
+                quat.mul(base_q0[3:7], quat.exp(dq[3:6])),
+                quat.mul(base_q0[7:].reshape(16, 4), quat.exp(dq[6:].reshape(16, 3))).reshape(-1)])
+            v0 = base_v0 + dv
+            knots = quat.log(kin_q[:, 7:].reshape(F + 1, 16, 4)) + xk
+            u = sim.interpolate_knots(knots, n)
+            qp, qv = self.rollout.rollout(q0, v0, u)
+            qf = jnp.concatenate([q0[None], qp[n - 1:: n]], 0)
+            vf = jnp.concatenate([v0[None], qv[n - 1:: n]], 0)
+            jq = qf[:, 7:].reshape(F + 1, 16, 4)
+            _, _, lm = body_mod.forward_kinematics(shape, qf[:, :3], qf[:, 3:7], jq)
+            rot_sim = jnp.concatenate([qf[:, 3:7][:, None], jq], 1)
+            rot_kin = jnp.concatenate([kin_q[:, 3:7][:, None], kin_q[:, 7:].reshape(F + 1, 16, 4)], 1)
+            terms = {
+                "root": losses.root_loss(qf[:, :3], kin_q[:, :3]),
+                "joint": losses.joint_loss(rot_sim, rot_kin, mask),
+                "image": losses.image_loss(lm, kp2d, conf, mask, cfw, K),
+                "limit": losses.limit_loss(jq, limits),
+            }
+            q_before = jnp.concatenate([q0[None], qp[:-1]], 0)
+            v_before = jnp.concatenate([v0[None], qv[:-1]], 0)
+            return losses.total_loss(terms, w), (qf, vf, terms, u, q_before, v_before)
+
+        self._loss_fn = window_loss
+        self._vg = jax.jit(jax.value_and_grad(window_loss, has_aux=True))
+        self._fwd = jax.jit(window_loss)
+
+    def value_and_grad(self, x, args):
+        (f, aux), g = self._vg(x, *args)
+        return float(f), np.asarray(g), aux
+
+    def value(self, x, args):
+        f, aux = self._fwd(x, *args)
+        return float(f), aux
+
+
+def _window_args(setup, plan: WindowPlan, start: int, base_q0, base_v0, free_init: bool):
+    sl = slice(start, start + plan.frames + 1)
+    mask = (~setup.bad_frames[sl]).astype(np.float64)
+    return (np.asarray(base_q0), np.asarray(base_v0), np.float64(1.0 if free_init else 0.0),
+            setup.kin_qpos_frames[sl], setup.keypoints_2d[sl], setup.confidence[sl], mask)
+
+
+def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | None = None,
+             cancel: Callable[[], bool] | None = None, objective: WindowObjective | None = None):
+    """Run windowed Basin-BFGS. Returns dict with per-step qpos/qvel/targets, per-frame qpos,
+    loss history and whether it was cancelled. Cancel keeps the best result so far (the rest of
+    the clip is then simulated with the kinematic targets)."""
+    from scipy.optimize import minimize
+
+    T = setup.kin_qpos_frames.shape[0]
+    plan = plan_windows(T, setup.fps, settings)
+    obj = objective or WindowObjective(setup, settings, plan)
+    rng = np.random.default_rng(settings.seed)
+    n = plan.steps_per_frame
+    t0 = time.time()
+    qpos_frames = setup.kin_qpos_frames.copy()
+    state_q = np.zeros((T, 71))
+    state_v = np.zeros((T, 54))
+    step_q, step_v, step_u = [], [], []
+    history: list[float] = []
+    cancelled = False
+    base_q0, base_v0 = setup.kin_qpos_frames[0], setup.kin_qvel_frames[0]
+
+    for wi, start in enumerate(plan.starts):
+        free = wi == 0
+        if wi > 0:
+            base_q0, base_v0 = state_q[start], state_v[start]
+        args = _window_args(setup, plan, start, base_q0, base_v0, free)
+        best = {"f": math.inf, "x": np.zeros(obj.n_vars), "aux": None}
+        counters = {"evals": 0, "basin": 0, "iter": 0}
+
+        def fun(x):
+            if cancel is not None and cancel():
+                raise Cancelled()
+            f, g, aux = obj.value_and_grad(x, args)
+            g = np.array(g)
+            counters["evals"] += 1
+            if not (np.isfinite(f) and np.all(np.isfinite(g))):
+                # a NaN rollout: reject the point (the line search backs off) and keep going
+                return 1e12, np.zeros_like(x)
+            if not free:
+                g[obj.n_knot:] = 0.0
+            if f < best["f"]:
+                best.update(f=f, x=x.copy(), aux=aux)
+                if progress is not None:
+                    qf = np.asarray(aux[0])
+                    cur = qpos_frames.copy()
+                    cur[start: start + plan.frames + 1] = qf
+                    progress(Progress(wi, len(plan.starts), counters["basin"], counters["iter"], counters["evals"],
+                                      f, best["f"], cur, time.time() - t0))
+            return f, g
+
+        def cb(*_):
+            counters["iter"] += 1
+            history.append(best["f"])
+
+        x_cur = np.zeros(obj.n_vars)
+        f_cur = math.inf
+        try:
+            for b in range(max(1, settings.basin_steps)):
+                counters["basin"], counters["iter"] = b, 0
+                if b == 0:
+                    x_start = x_cur
+                else:
+                    x_start = x_cur.copy()
+                    x_start[: obj.n_knot] += rng.normal(0, settings.basin_stepsize_rad, obj.n_knot)
+                    if free:
+                        x_start[obj.n_knot:] += rng.normal(0, 0.1 * settings.basin_stepsize_rad, 108)
+                r = minimize(fun, x_start, jac=True, method="BFGS", callback=cb,
+                             options={"maxiter": settings.iterations, "gtol": 1e-9})
+                f_new = float(r.fun)
+                # Metropolis: always accept improvements, sometimes accept worse basins
+                T_b = settings.basin_temperature * max(abs(f_cur), 1e-9) if np.isfinite(f_cur) else 1.0
+                if f_new < f_cur or rng.random() < math.exp(-(f_new - f_cur) / T_b):
+                    x_cur, f_cur = r.x, f_new
+        except Cancelled:
+            cancelled = True
+        if best["aux"] is None:  # cancelled before the first evaluation: simulate the start point
+            f, aux = obj.value(np.zeros(obj.n_vars), args)
+            best.update(f=f, aux=aux)
+        qf, vf, _, u, q_before, v_before = (np.asarray(a) if not isinstance(a, dict) else a for a in best["aux"])
+        # keep this window up to the next window's start (or to its end for the last one)
+        stop = plan.starts[wi + 1] if wi + 1 < len(plan.starts) and not cancelled else start + plan.frames
+        keep = stop - start
+        qpos_frames[start: stop + 1] = qf[: keep + 1]
+        state_q[start: stop + 1] = qf[: keep + 1]
+        state_v[start: stop + 1] = vf[: keep + 1]
+        # per-step states (state before each step) for kinetics
+        step_q.append(q_before[: keep * n])
+        step_v.append(v_before[: keep * n])
+        step_u.append(u[: keep * n])
+        if progress is not None:
+            progress(Progress(wi, len(plan.starts), counters["basin"], counters["iter"], counters["evals"],
+                              best["f"], best["f"], qpos_frames.copy(), time.time() - t0))
+        if cancelled:
+            break
+    return {
+        "plan": plan, "options": obj.options, "model": obj.model,
+        "qpos_frames": qpos_frames, "qpos_steps": np.concatenate(step_q), "qvel_steps": np.concatenate(step_v),
+        "targets_steps": np.concatenate(step_u), "loss_history": np.asarray(history), "cancelled": cancelled,
+        "frames_done": stop + 1,
+    }
+

@@ -1,0 +1,193 @@
+"""PD-controlled physics of the body in the scene: model building, the differentiable MJX rollout,
+and a MuJoCo C replay that measures kinetics (torques, contact forces).
+
+PD control (paper §3.2): tau = kp * log(q^-1 ⊗ exp(q̂)) - kd * qdot per ball joint. The kd term is
+the joints' `damping`, which MuJoCo integrates implicitly (Euler with eulerdamp); explicit kd
+blows up within a few steps on the light hand/foot links (DESIGN.md). The kp term is computed in
+JAX and written to qfrc_applied. No residual forces act on the root.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import numpy as np
+
+from . import quat, skeleton
+from .body import BodyShape, body_spec
+from .scene import Scene
+
+logging.getLogger("mujoco").setLevel(logging.ERROR)
+
+
+@dataclasses.dataclass(frozen=True)
+class SimOptions:
+    """Simulation constants. Defaults: the paper's kp/kd and ground friction, MJX Newton solver
+    with 4 fixed-trip iterations (DESIGN.md: 1 iteration chatters)."""
+
+    dt_s: float = 0.001
+    kp: float = 200.0  # N m / rad
+    kd: float = 5.0  # N m s / rad
+    solver_iterations: int = 4
+    ls_iterations: int = 4
+    armature: float = 0.01  # kg m^2, stabilises the light distal links at ms steps
+    friction: float = 0.8
+
+
+def build_spec(body: BodyShape, scene: Scene, options: SimOptions):
+    """MjSpec of body + ground plane (z = 0) + scene boxes, with options applied."""
+    import mujoco
+
+    spec = body_spec(body, kd=options.kd, armature=options.armature, friction=scene.friction)
+    spec.option.timestep = options.dt_s
+    spec.option.iterations = options.solver_iterations
+    spec.option.ls_iterations = options.ls_iterations
+    spec.option.solver = mujoco.mjtSolver.mjSOL_NEWTON
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_EULER
+    spec.option.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
+    # the body collides with the world only (contype 1 / conaffinity 0 on capsules): the rest pose
+    # overlaps itself and self-collision made steps 4x slower in MJX (DESIGN.md)
+    spec.worldbody.add_geom(name="ground", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[50, 50, 0.1],
+                            contype=0, conaffinity=1, friction=[scene.friction, 0.005, 0.0001],
+                            rgba=[0.8, 0.8, 0.8, 1])
+    for i, b in enumerate(scene.boxes):
+        b.validate()
+        spec.worldbody.add_geom(name=f"box_{i}_{b.name}", type=mujoco.mjtGeom.mjGEOM_BOX,
+                                pos=list(b.center_m), quat=list(b.quat_wxyz), size=list(b.half_size_m),
+                                contype=0, conaffinity=1, friction=[scene.friction, 0.005, 0.0001],
+                                rgba=[0.6, 0.45, 0.3, 1])
+    return spec
+
+
+def build_model(body: BodyShape, scene: Scene, options: SimOptions = SimOptions()):
+    return build_spec(body, scene, options).compile()
+
+
+def pd_torque(joint_quats, target_rotvec, kp: float):
+    """kp term of the PD controller, (..., 16, 4) x (..., 16, 3) -> (..., 48) N m in joint frames."""
+    err = quat.log(quat.mul(quat.conj(joint_quats), quat.exp(target_rotvec)))
+    return kp * err.reshape(err.shape[:-2] + (-1,))
+
+
+def interpolate_knots(knots, steps_per_knot: int):
+    """Linear interpolation of per-frame control knots (K+1, ...) to per-step controls (K*n, ...).
+
+    Step s uses the target at time s*dt, between knots s//n and s//n + 1 (numpy or JAX)."""
+    xp = quat._xp(knots)
+    n = steps_per_knot
+    a = (xp.arange(n) / n).reshape((1, n) + (1,) * (knots.ndim - 1))
+    seg = knots[:-1, None] * (1 - a) + knots[1:, None] * a
+    return seg.reshape((-1,) + knots.shape[1:])
+
+
+class MjxRollout:
+    """Jit-able PD rollout on MJX. Build once per (model, dtype); call `rollout` inside jit.
+
+    rollout(qpos0 (71,), qvel0 (54,), targets (S, 16, 3)) -> (qpos (S, 71), qvel (S, 54)) after
+    each step. `jax.checkpoint` on the step keeps reverse-mode memory flat in S.
+    """
+
+    def __init__(self, model, options: SimOptions, remat: bool = True):
+        import jax
+        from mujoco import mjx
+
+        from . import mjx_solver
+
+        self.options = options
+        self.model = model
+        self._iterations = options.solver_iterations
+        mjx_solver.install(options.solver_iterations)
+        self.mx = mjx.put_model(model)
+        self._mjx = mjx
+        self._remat = remat
+        self._jax = jax
+
+    def rollout(self, qpos0, qvel0, targets):
+        import jax
+        import jax.numpy as jnp
+
+        from . import mjx_solver
+
+        mjx_solver.install(self._iterations)  # trip count is read while tracing
+        mx, mjx, kp = self.mx, self._mjx, self.options.kp
+        d0 = mjx.make_data(mx)
+        d0 = d0.replace(qpos=qpos0, qvel=qvel0)
+
+        def step(d, target):
+            tau = pd_torque(d.qpos[7:].reshape(skeleton.N_JOINTS, 4), target, kp)
+            d = d.replace(qfrc_applied=jnp.concatenate([jnp.zeros(6, tau.dtype), tau]))
+            d = mjx.step(mx, d)
+            return d, (d.qpos, d.qvel)
+
+        if self._remat:
+            step = jax.checkpoint(step)
+        _, (qp, qv) = jax.lax.scan(step, d0, targets)
+        return qp, qv
+
+
+# ---------------------------------------------------------------- MuJoCo C replay + kinetics
+def contact_groups(model, scene: Scene) -> tuple[str, ...]:
+    return ("l_foot", "r_foot", "body") + tuple(f"box:{b.name}" for b in scene.boxes)
+
+
+def _geom_group(model, scene: Scene):
+    """(ngeom,) group index of each geom for contact bookkeeping (-1 for ground/boxes)."""
+    import mujoco
+
+    l_ankle = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "l_ankle")
+    r_ankle = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "r_ankle")
+    g = np.full(model.ngeom, 2)
+    g[model.geom_bodyid == l_ankle] = 0
+    g[model.geom_bodyid == r_ankle] = 1
+    g[model.geom_bodyid == 0] = -1
+    return g
+
+
+def kinetics(model, scene: Scene, qpos: np.ndarray, qvel: np.ndarray, targets: np.ndarray, options: SimOptions):
+    """Joint torques and contact forces along a given trajectory, evaluated with MuJoCo C.
+
+    qpos (S, 71), qvel (S, 54) are the states *before* each step and targets (S, 16, 3) the PD
+    targets of that step. Returns torques (S, 48) N m (kp term + damping), contact force on the
+    body per group (S, C, 3) N in the world frame, centre of pressure per group (S, C, 3) m (NaN
+    without contact). Groups: l_foot, r_foot, body (other capsules on the ground), box:<name>
+    (everything touching that box). Forces are those the world exerts on the body.
+    """
+    import mujoco
+
+    d = mujoco.MjData(model)
+    S = qpos.shape[0]
+    groups = contact_groups(model, scene)
+    gg = _geom_group(model, scene)
+    box_geoms = {mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"box_{i}_{b.name}"): 3 + i
+                 for i, b in enumerate(scene.boxes)}
+    tau = np.zeros((S, 3 * skeleton.N_JOINTS))
+    F = np.zeros((S, len(groups), 3))
+    cop = np.full((S, len(groups), 3), np.nan)
+    f6 = np.zeros(6)
+    for s in range(S):
+        d.qpos[:] = qpos[s]
+        d.qvel[:] = qvel[s]
+        jq = qpos[s, 7:].reshape(skeleton.N_JOINTS, 4)
+        tp = pd_torque(jq, targets[s], options.kp)
+        d.qfrc_applied[:] = 0
+        d.qfrc_applied[6:] = tp
+        mujoco.mj_forward(model, d)
+        tau[s] = tp - options.kd * qvel[s, 6:]
+        wsum = np.zeros((len(groups), 3))
+        fz = np.zeros(len(groups))
+        for c in range(d.ncon):
+            con = d.contact[c]
+            mujoco.mj_contactForce(model, d, c, f6)
+            # contact frame rows: normal first; force on geom2 from geom1 is +frame^T f
+            fw = con.frame.reshape(3, 3).T @ f6[:3]
+            g1, g2 = con.geom1, con.geom2
+            body_geom, world_geom, sign = (g2, g1, 1.0) if gg[g1] == -1 else (g1, g2, -1.0)
+            grp = box_geoms.get(world_geom, gg[body_geom])
+            fb = sign * fw
+            F[s, grp] += fb
+            if fb[2] > 0:
+                wsum[grp] += fb[2] * con.pos
+                fz[grp] += fb[2]
+        ok = fz > 1e-6
+        cop[s, ok] = wsum[ok] / fz[ok, None]
+    return tau, F, cop
