@@ -75,3 +75,25 @@ def test_clean_mocap_harness_end_to_end(tmp_path):
     assert out["kinematics"]["mpjpe_2d"] < 30.0
     assert out["ground_angle_deg"] < 5.0  # the true floor is found from a walk
     assert out["frames"] == 10 and out["wall_s"] > 0 and "jax" in out["machine"]
+
+
+@pytest.mark.skipif(not WALK.exists(), reason=f"mocap not found at {WALK} (shared data)")
+def test_protocol_inputs_clean_is_the_reference_noisy_is_seeded_corruption():
+    from diffphy_core import metrics
+
+    est, ref, wfc = accuracy.make_inputs(WALK, "clean", 1.0, 0.5, seed=0)
+    assert est is ref and est.fps == accuracy.VIDEO_FPS and est.n_frames == 31
+    lm3, _, _ = ref.landmarks()
+    # the virtual camera's world is the mocap's: z up, the feet near z = 0
+    from diffphy_core.camera import transform_points
+
+    feet = transform_points(wfc, lm3)[:, [7, 8, 9, 10], 2]
+    assert -0.05 < np.nanmin(feet) < 0.1
+    noisy, ref2, _ = accuracy.make_inputs(WALK, "noisy", 1.0, 0.5, seed=3)
+    again, _, _ = accuracy.make_inputs(WALK, "noisy", 1.0, 0.5, seed=3)
+    other, _, _ = accuracy.make_inputs(WALK, "noisy", 1.0, 0.5, seed=4)
+    n3, _, _ = noisy.landmarks()
+    assert metrics.mpjpe_g(n3, lm3) > 5.0  # corrupted by tens of mm, not a copy
+    np.testing.assert_array_equal(np.nan_to_num(noisy.joints_3d), np.nan_to_num(again.joints_3d))
+    assert not np.allclose(np.nan_to_num(noisy.joints_3d), np.nan_to_num(other.joints_3d))
+    np.testing.assert_array_equal(ref2.joints_3d, ref.joints_3d)  # reference stays clean

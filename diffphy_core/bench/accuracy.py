@@ -146,17 +146,24 @@ def mocap_estimates(path, start_s: float, seconds: float):
     return est, np.asarray(world_from_camera, np.float64)
 
 
-def corrupt(est, seed: int):
+def corrupt(clean, seed: int, world_from_camera: np.ndarray):
+    """synth.corrupt with its default error model, in the mocap's world (its floor and up axis)."""
     synth = _require("diffphy_core.synth", "the noisy protocol")
-    rng = np.random.default_rng(seed)
-    params = synth.ErrorParams() if hasattr(synth, "ErrorParams") else None
-    return synth.corrupt(est, rng, params)
+    return synth.corrupt(clean, np.random.default_rng(seed), synth.ErrorParams(), world_from_camera=world_from_camera)
+
+
+def make_inputs(mocap: Path, protocol: str, seconds: float, start_s: float, seed: int):
+    """(input estimates, clean reference estimates, the mocap's world_from_camera) of a protocol."""
+    if protocol not in ("clean", "noisy"):
+        raise InputError("<command line>", f"unknown protocol {protocol!r}.", "use clean or noisy.", "protocol")
+    clean, world_from_camera = mocap_estimates(mocap, start_s, seconds)
+    est = clean if protocol == "clean" else corrupt(clean, seed, world_from_camera)
+    return est, clean, world_from_camera
 
 
 def run_accuracy(mocap: Path, protocol: str, seconds: float, start_s: float, settings, quiet: bool = False) -> dict:
     t0 = time.perf_counter()
-    clean, world_from_camera = mocap_estimates(mocap, start_s, seconds)
-    est = clean if protocol == "clean" else corrupt(clean, settings.seed)
+    est, clean, world_from_camera = make_inputs(mocap, protocol, seconds, start_s, settings.seed)
     res, rec_s = reconstruct(est, settings, quiet)
     rep = metrics.report(res, estimates=clean, reference=clean)
     true_up = np.asarray(world_from_camera)[2, :3]  # the mocap's z axis in the camera frame
