@@ -279,6 +279,23 @@ def report(result, estimates=None, reference=None) -> dict:
     }
 
 
+def estimates_metrics(est, reference=None, bad_frames=None) -> dict:
+    """Errors of raw estimates (their own 3D landmarks, camera frame) before any fitting: tv and,
+    with a reference, mpjpe_g, mpjpe, mpjpe_pa and mpjpe_2d (the estimates' 2D vs the reference's).
+    Landmarks the estimates do not map drop out."""
+    lm3, lm2, c = est.landmarks()
+    T = est.n_frames
+    bad = np.zeros(T, bool) if bad_frames is None else np.asarray(bad_frames, bool)
+    out = {"tv": total_variation(np.where((c > 0)[..., None], lm3, np.nan))}
+    if reference is not None:
+        _check_frames(reference, T, "reference")
+        ref3, ref2, cref = reference.landmarks()
+        m = (cref > 0) & (c > 0) & ~bad[:, None]
+        out.update(mpjpe_g=mpjpe_g(lm3, ref3, m), mpjpe=mpjpe(lm3, ref3, m), mpjpe_pa=mpjpe_pa(lm3, ref3, m),
+                   mpjpe_2d=mpjpe_2d(lm2, ref2, np.where(m, 1.0, 0.0)))
+    return {k: _none_if_nan(v) for k, v in out.items()}
+
+
 #: column order and headers of the printed tables
 TABLE_COLUMNS = (
     ("mpjpe_g", "MPJPE-G mm"), ("mpjpe", "MPJPE mm"), ("mpjpe_pa", "PA mm"), ("mpjpe_2d", "2d px"),
@@ -288,7 +305,9 @@ TABLE_COLUMNS = (
 
 
 def format_table(rep: dict, rows=("kinematics", "physics")) -> str:
-    """Paper-style text table of a report (missing values as '–')."""
+    """Paper-style text table of a report (missing values as '–'); an "input" row comes first when
+    the report has one."""
+    rows = (("input",) if "input" in rep else ()) + tuple(rows)
     cols = [(k, h) for k, h in TABLE_COLUMNS if any(k in rep.get(r, {}) for r in rows)]
     width = [max(len(h), 7) for _, h in cols]
     lines = ["".ljust(11) + "  ".join(h.rjust(w) for (_, h), w in zip(cols, width))]

@@ -291,3 +291,17 @@ def test_evaluate_command_writes_json_and_table(tmp_path, capsys):
     est_mod.save(_estimates(lm_cam[:4]), tmp_path / "short.npz")
     assert main(["evaluate", str(tmp_path / "result.npz"), "--reference", str(tmp_path / "short.npz")]) == 2
     assert "short.npz" in capsys.readouterr().err
+
+
+def test_estimates_metrics_of_raw_input():
+    _, _, lm = _standing(T=6)
+    lm_cam = _to_camera_by_hand(lm)
+    ref = _estimates(lm_cam)
+    est = _estimates(lm_cam + np.array([0.0, 0.03, 0.04]), px_offset=(0.0, 0.0))
+    est.confidence_2d[:, 5] = 0.0  # an undetected landmark drops out
+    est.joints_3d[:, 5] += 9.0
+    m = metrics.estimates_metrics(est, ref)
+    assert m["mpjpe_g"] == pytest.approx(50.0)
+    assert m["mpjpe"] == pytest.approx(0.0, abs=1e-9)
+    assert m["mpjpe_2d"] > 0 and m["tv"] == pytest.approx(0.0, abs=1e-12)
+    assert "input" in metrics.format_table({"input": m, "kinematics": {}, "physics": {}})

@@ -171,6 +171,7 @@ def run_accuracy(mocap: Path, protocol: str, seconds: float, start_s: float, set
         "benchmark": "accuracy", "protocol": protocol, "mocap": Path(mocap).name, "start_s": start_s,
         "seconds": seconds, "fps": VIDEO_FPS, "frames": clean.n_frames,
         "settings": dataclasses.asdict(settings),
+        "input": metrics.estimates_metrics(est, clean),
         **rep,
         "ground_angle_deg": up_angle_deg(res.scene.world_from_camera, true_up),
         "reconstruct_s": rec_s, "wall_s": time.perf_counter() - t0, "machine": machine_string(),
