@@ -27,6 +27,9 @@ import numpy as np
 from . import body, quat, skeleton
 from .errors import InputError
 
+#: initial LM damping: starting this damped keeps frames out of the local minima a bold first
+#: Gauss-Newton step from the rest pose falls into (measured: 0 of 300 random poses stuck vs 13 at 1e-3)
+_LAMBDA0 = 0.1
 CHUNK = 256  # frames per batched solve; bounds the Jacobian's memory (CHUNK x 270 x 54 doubles)
 N_VARS = 6 + 3 * skeleton.N_JOINTS  # root position, root rotation increment, joint rotation increments
 _NQ = 7 + 4 * skeleton.N_JOINTS
@@ -54,6 +57,8 @@ class IKWeights:
 
     rest_reg: float = 1e-4  # every joint DoF, towards the rest pose
     unobservable_reg: float = 1e-2  # wrists and forearm twist: no landmark beyond the wrist sees them
+    hinge_reg: float = 1e-2  # knee ab/adduction and twist, elbow ab/adduction: nearly hinges, and
+    # a knee twist moves the ankle exactly as a hip twist does, so without this they split the twist
     limit_weight: float = 1.0  # per rad^2 of limit violation
     smooth_weight: float = 1e-4  # per rad^2 / m^2 of change between consecutive frames
 
@@ -63,6 +68,8 @@ class IKWeights:
         for side in "lr":
             reg[_J[f"{side}_wrist"], :] = self.unobservable_reg
             reg[_J[f"{side}_elbow"], 2] = self.unobservable_reg  # twist about the forearm axis
+            reg[_J[f"{side}_elbow"], 0] = self.hinge_reg
+            reg[_J[f"{side}_knee"], [0, 2]] = self.hinge_reg
         return reg.reshape(-1)
 
 
@@ -85,68 +92,89 @@ def _right_jacobian_inv(phi):
     return np.eye(3) + 0.5 * K + coef[..., None, None] * (K @ K)
 
 
+def _cross(a, b):
+    """np.cross without its per-call overhead (it dominated the solver's time)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
+
+
+_NB = len(skeleton.BODIES)
+_NL = skeleton.N_LANDMARKS
+_NJ = skeleton.N_JOINTS
+# index arrays that scatter per-body 3x3 blocks into the (54, 54) normal matrix
+_BLK_R = (3 + 3 * np.arange(_NB)[:, None, None] + np.arange(3)[None, :, None]) * np.ones((1, 1, 3), int)
+_BLK_C = np.swapaxes(_BLK_R, 1, 2)
+
+
 class _Problem:
-    """Fixed data of one chunk: targets, weights, neighbours, weights of the cost terms."""
+    """One chunk of frames: targets, weights, neighbours and the weights of the cost terms.
 
-    def __init__(self, shape, target, sqrt_w, nb_prev, nb_next, reg_w, limits, limit_w, smooth_w):
+    The residual vector per frame is [landmarks (66), regulariser (48), limits (48), smoothness per
+    neighbour (3 + 51)]; only the landmark rows' Jacobian is stored densely, the other terms add
+    3x3 blocks to the normal equations directly.
+    """
+
+    def __init__(self, shape, target, sqrt_w, neighbours, reg_w, limits, limit_w, smooth_w):
         self.shape, self.target, self.sqrt_w = shape, target, sqrt_w
-        self.nb = [n for n in (nb_prev, nb_next) if n is not None]  # (pos (C,3), quats (C,17,4), has (C,))
-        self.sqrt_reg = np.sqrt(reg_w)
-        self.limits = limits
-        self.sqrt_lim = np.sqrt(limit_w)
-        self.sqrt_sm = np.sqrt(smooth_w)
+        self.neighbours = neighbours  # [(pos (C,3), quats (C,17,4), has (C,))]
+        self.reg = reg_w.reshape(_NJ, 3)
+        self.lo, self.hi = limits[:, 0].reshape(_NJ, 3), limits[:, 1].reshape(_NJ, 3)
+        self.limit_w = limit_w
+        self.smooth_w = smooth_w
 
-    def residual(self, pos, quats, jacobian=False):
-        """pos (C, 3), quats (C, 17, 4) (root first) -> residuals (C, R) [, Jacobian (C, R, 54)]."""
-        C = pos.shape[0]
+    def evaluate(self, pos, quats):
+        """Everything the cost and the normal equations need, per frame (a dict of (C, ...) arrays)."""
         body_pos, body_quat, lm = body.forward_kinematics(self.shape, pos, quats[:, 0], quats[:, 1:])
-        sw = self.sqrt_w[..., None]
-        res = [(sw * (lm - self.target)).reshape(C, -1)]
+        r_lm = self.sqrt_w[..., None] * (lm - self.target)  # (C, 22, 3)
         rv = quat.log(quats[:, 1:])  # (C, 16, 3)
-        r_flat = rv.reshape(C, -1)
-        res.append(self.sqrt_reg * r_flat)
-        lo, hi = self.limits[:, 0], self.limits[:, 1]
-        res.append(self.sqrt_lim * (np.maximum(lo - r_flat, 0.0) + np.maximum(r_flat - hi, 0.0)))
-        for nb_pos, nb_quat, has in self.nb:
-            s = (self.sqrt_sm * has)[:, None]
-            res.append(s * (pos - nb_pos))
-            res.append(s * quat.log(quat.mul(quat.conj(nb_quat), quats)).reshape(C, -1))
-        r = np.concatenate(res, -1)
-        if not jacobian:
-            return r
-        nb_ = len(skeleton.BODIES)
-        J = np.zeros((C, r.shape[1], N_VARS))
-        # landmarks: a rotation about body b's axis k moves every point below b by R_b e_k x (x - p_b)
-        R = quat.to_matrix(body_quat)  # (C, 17, 3, 3), columns = body axes in the world
-        lever = lm[:, :, None, :] - body_pos[:, None, :, :]  # (C, 22, 17, 3)
-        axes = np.swapaxes(R, -1, -2)  # (C, 17, k, 3)
-        d = np.cross(axes[:, None, :, :, :], lever[:, :, :, None, :])  # (C, 22, 17, k, 3)
-        d = d * (_ANCESTOR[None, :, :, None, None] * self.sqrt_w[:, :, None, None, None])
-        nl = skeleton.N_LANDMARKS
-        J[:, :3 * nl, 3:] = np.transpose(d, (0, 1, 4, 2, 3)).reshape(C, 3 * nl, 3 * nb_)
-        J[:, :3 * nl, :3] = np.tile(np.eye(3), (nl, 1))[None] * np.repeat(self.sqrt_w, 3, 1)[..., None]
-        # joint rotation vectors: d r / d delta is the inverse right Jacobian, per joint
-        Jr = _right_jacobian_inv(rv)  # (C, 16, 3, 3)
-        row = 3 * nl
-        nj = skeleton.N_JOINTS
-        blocks = np.zeros((C, 3 * nj, 3 * nj))
-        for j in range(nj):
-            blocks[:, 3 * j:3 * j + 3, 3 * j:3 * j + 3] = Jr[:, j]
-        J[:, row:row + 3 * nj, 6:] = self.sqrt_reg[None, :, None] * blocks
-        row += 3 * nj
-        active = np.where(r_flat < lo, -1.0, 0.0) + np.where(r_flat > hi, 1.0, 0.0)
-        J[:, row:row + 3 * nj, 6:] = (self.sqrt_lim * active)[..., None] * blocks
-        row += 3 * nj
-        for nb_pos, nb_quat, has in self.nb:
-            s = (self.sqrt_sm * has)[:, None, None]
-            J[:, row:row + 3, :3] = s * np.eye(3)
-            row += 3
+        viol_lo = np.maximum(self.lo - rv, 0.0)
+        viol_hi = np.maximum(rv - self.hi, 0.0)
+        cost = (np.sum(r_lm ** 2, (1, 2)) + np.sum(self.reg * rv ** 2, (1, 2))
+                + self.limit_w * np.sum((viol_lo + viol_hi) ** 2, (1, 2)))
+        ev = dict(pos=pos, quats=quats, body_pos=body_pos, body_quat=body_quat, lm=lm, r_lm=r_lm, rv=rv,
+                  viol_lo=viol_lo, viol_hi=viol_hi)
+        for k, (nb_pos, nb_quat, has) in enumerate(self.neighbours):
+            dp = pos - nb_pos
             rel = quat.log(quat.mul(quat.conj(nb_quat), quats))  # (C, 17, 3)
-            Jn = _right_jacobian_inv(rel)
-            for b in range(nb_):
-                J[:, row + 3 * b:row + 3 * b + 3, 3 + 3 * b:6 + 3 * b] = s * Jn[:, b]
-            row += 3 * nb_
-        return r, J
+            cost = cost + self.smooth_w * has * (np.sum(dp ** 2, -1) + np.sum(rel ** 2, (1, 2)))
+            ev[f"dp{k}"], ev[f"rel{k}"] = dp, rel
+        ev["cost"] = cost
+        return ev
+
+    def normal_equations(self, ev):
+        """Gauss-Newton H (C, 54, 54) and gradient g (C, 54) of half the cost."""
+        C = ev["pos"].shape[0]
+        # landmarks: a rotation about body b's axis k moves every point below b by R_b e_k x (x - p_b)
+        axes = np.swapaxes(quat.to_matrix(ev["body_quat"]), -1, -2)  # (C, 17, k, 3) body axes in the world
+        lever = ev["lm"][:, :, None, :] - ev["body_pos"][:, None, :, :]  # (C, 22, 17, 3)
+        d = _cross(axes[:, None, :, :, :], lever[:, :, :, None, :])  # (C, 22, 17, k, 3)
+        d = d * (_ANCESTOR[None, :, :, None, None] * self.sqrt_w[:, :, None, None, None])
+        J = np.empty((C, _NL * 3, N_VARS))
+        J[:, :, 3:] = np.transpose(d, (0, 1, 4, 2, 3)).reshape(C, 3 * _NL, 3 * _NB)
+        J[:, :, :3] = np.tile(np.eye(3), (_NL, 1))[None] * np.repeat(self.sqrt_w, 3, 1)[..., None]
+        Jt = np.swapaxes(J, 1, 2)
+        H = Jt @ J
+        g = (Jt @ ev["r_lm"].reshape(C, -1, 1))[..., 0]
+        # joint rotation vectors r = log(q): d r / d delta is the inverse right Jacobian
+        Jr = _right_jacobian_inv(ev["rv"])  # (C, 16, 3, 3)
+        active = (ev["viol_lo"] > 0) | (ev["viol_hi"] > 0)
+        D = self.reg + self.limit_w * active  # (C, 16, 3) Gauss-Newton weights per component
+        e = self.reg * ev["rv"] + self.limit_w * (ev["viol_hi"] - ev["viol_lo"])
+        blocks = np.zeros((C, _NB, 3, 3))
+        gb = np.zeros((C, _NB, 3))
+        blocks[:, 1:] = np.einsum("cjki,cjk,cjkl->cjil", Jr, D, Jr)
+        gb[:, 1:] = np.einsum("cjki,cjk->cji", Jr, e)
+        for k, (_, _, has) in enumerate(self.neighbours):
+            s = (self.smooth_w * has)[:, None]
+            H[:, :3, :3] += s[..., None] * np.eye(3)
+            g[:, :3] += s * ev[f"dp{k}"]
+            Jn = _right_jacobian_inv(ev[f"rel{k}"])  # (C, 17, 3, 3)
+            blocks += s[..., None, None] * np.einsum("cbki,cbkl->cbil", Jn, Jn)
+            gb += s[..., None] * np.einsum("cbki,cbk->cbi", Jn, ev[f"rel{k}"])
+        H[:, _BLK_R, _BLK_C] += blocks
+        g[:, 3:] += gb.reshape(C, -1)
+        return H, g
 
 
 def _apply(pos, quats, dx):
@@ -155,28 +183,25 @@ def _apply(pos, quats, dx):
     return pos + dpos, quat.normalize(quat.mul(quats, dq))
 
 
+def _select(ok, new: dict, old: dict) -> dict:
+    return {k: np.where(ok.reshape((-1,) + (1,) * (v.ndim - 1)), v, old[k]) for k, v in new.items()}
+
+
 def _levenberg_marquardt(problem: _Problem, pos, quats, n_iter: int):
     """n_iter LM steps for every frame at once (each with its own damping). Returns pos, quats, cost (C,)."""
     C = pos.shape[0]
-    lam = np.full(C, 1e-3)
-    cost = np.sum(problem.residual(pos, quats) ** 2, -1)
-    eye = np.eye(N_VARS)
+    lam = np.full(C, _LAMBDA0)
+    ev = problem.evaluate(pos, quats)
+    idx = np.arange(N_VARS)
     for _ in range(n_iter):
-        r, J = problem.residual(pos, quats, jacobian=True)
-        Jt = np.swapaxes(J, 1, 2)
-        H = Jt @ J
-        g = (Jt @ r[..., None])[..., 0]
-        diag = np.diagonal(H, axis1=1, axis2=2)
-        A = H + (lam[:, None] * (diag + 1e-9))[..., None] * eye
-        dx = -np.linalg.solve(A, g[..., None])[..., 0]
-        pos_n, quats_n = _apply(pos, quats, dx)
-        cost_n = np.sum(problem.residual(pos_n, quats_n) ** 2, -1)
-        ok = cost_n < cost
-        pos = np.where(ok[:, None], pos_n, pos)
-        quats = np.where(ok[:, None, None], quats_n, quats)
-        cost = np.where(ok, cost_n, cost)
+        H, g = problem.normal_equations(ev)
+        H[:, idx, idx] += lam[:, None] * (H[:, idx, idx] + 1e-9)
+        dx = -np.linalg.solve(H, g[..., None])[..., 0]
+        ev_new = problem.evaluate(*_apply(ev["pos"], ev["quats"], dx))
+        ok = ev_new["cost"] < ev["cost"]
+        ev = _select(ok, ev_new, ev)
         lam = np.clip(np.where(ok, lam * 0.3, lam * 5.0), 1e-9, 1e9)
-    return pos, quats, cost
+    return ev["pos"], ev["quats"], ev["cost"]
 
 
 # ---------------------------------------------------------------- initialisation (numpy)
@@ -232,6 +257,62 @@ def _root_from_landmarks(landmarks: np.ndarray, w: np.ndarray):
     return pos, quat.continuous(q)
 
 
+def _frame_from_axes(z_axis, x_hint, ok):
+    """(T, 3, 3) rotations whose z column is z_axis and whose x column lies towards x_hint
+    (identity where ok is False or the hint is parallel to z)."""
+    z = z_axis / np.maximum(np.linalg.norm(z_axis, axis=-1, keepdims=True), 1e-12)
+    x = x_hint - np.sum(x_hint * z, -1, keepdims=True) * z
+    xn = np.linalg.norm(x, axis=-1, keepdims=True)
+    good = ok & (xn[:, 0] > 0.2 * np.linalg.norm(x_hint, axis=-1))
+    x = x / np.maximum(xn, 1e-12)
+    R = np.stack([x, np.cross(z, x), z], -1)
+    R[~good] = np.eye(3)
+    return R, good
+
+
+def _swing(u_from, u_to):
+    """(T, 3, 3) smallest rotations taking unit u_from (3,) onto the directions u_to (T, 3)."""
+    u_to = u_to / np.maximum(np.linalg.norm(u_to, axis=-1, keepdims=True), 1e-12)
+    axis = np.cross(u_from, u_to)
+    s = np.linalg.norm(axis, axis=-1)
+    ang = np.arctan2(s, np.sum(u_from * u_to, -1))
+    # antiparallel: any axis orthogonal to u_from; x suits the limbs' -z rest direction
+    axis = np.where(s[:, None] > 1e-9, axis / np.maximum(s, 1e-12)[:, None], np.array([1.0, 0.0, 0.0]))
+    return quat.to_matrix(quat.exp(axis * ang[:, None]))
+
+
+def _init_limbs(landmarks, w, root_q):
+    """Joint quaternions (T, 16, 4): shoulders, hips, elbows and knees from the observed limb
+    directions, the rest at rest. The parent (spine3 / pelvis) is assumed at the root's orientation.
+
+    Each upper limb's frame gets z along minus the bone and x so that the observed lower limb bends
+    the way the hinge bends (forearm forward, shin backward); a bold LM step from the rest pose can
+    instead fold a raised arm backwards into the elbow limit and stay there.
+    """
+    T = landmarks.shape[0]
+    ok = w > 0
+    q = quat.identity((T, skeleton.N_JOINTS))
+    R_root = quat.to_matrix(root_q)
+    down = np.array([0.0, 0.0, -1.0])
+    for side in "lr":
+        for upper, lower, end, bend in (("shoulder", "elbow", "wrist", 1.0), ("hip", "knee", "ankle", -1.0)):
+            a, b, c = (_LM[f"{side}_{n}"] for n in (upper, lower, end))
+            seen_ab = ok[:, a] & ok[:, b]
+            seen_abc = seen_ab & ok[:, c]
+            # directions in the parent's (root-aligned) frame
+            u = np.einsum("tji,tj->ti", R_root, landmarks[:, b] - landmarks[:, a])
+            f = np.einsum("tji,tj->ti", R_root, landmarks[:, c] - landmarks[:, b])
+            R_plane, planar = _frame_from_axes(-u, bend * f, seen_abc)
+            R_swing = _swing(down, u)
+            R_up = np.where(planar[:, None, None], R_plane, np.where(seen_ab[:, None, None], R_swing, np.eye(3)))
+            q[:, _J[f"{side}_{upper}"]] = quat.from_matrix(R_up)
+            cosang = np.sum(u * f, -1) / np.maximum(np.linalg.norm(u, axis=-1) * np.linalg.norm(f, axis=-1), 1e-12)
+            flex = np.where(planar, np.arccos(np.clip(cosang, -1.0, 1.0)), 0.0)
+            # elbow flexion is a negative y rotation, knee flexion a positive one
+            q[:, _J[f"{side}_{lower}"]] = quat.exp(np.stack([0 * flex, -bend * flex, 0 * flex], -1))
+    return q
+
+
 def _validate(landmarks, weights, init_qpos):
     lm = np.asarray(landmarks, dtype=np.float64)
     if lm.ndim != 3 or lm.shape[1:] != (skeleton.N_LANDMARKS, 3):
@@ -254,13 +335,14 @@ def _validate(landmarks, weights, init_qpos):
 
 
 # ---------------------------------------------------------------- public API
-def solve_ik(shape: body.BodyShape, landmarks, weights, init_qpos=None, iterations: int = 30,
-             weights_cfg: IKWeights = IKWeights(), smooth_rounds: int = 2) -> np.ndarray:
+def solve_ik(shape: body.BodyShape, landmarks, weights, init_qpos=None, iterations: int = 25,
+             weights_cfg: IKWeights = IKWeights(), smooth_rounds: int = 1) -> np.ndarray:
     """Poses (T, 71) whose landmarks best match the given ones (any frame; usually the camera's).
 
     landmarks (T, 22, 3) m in skeleton.LANDMARKS order; weights (T, 22) >= 0 (confidences).
     NaN landmarks and weight-0 landmarks are ignored. init_qpos (T, 71) optional starting poses;
-    without it the root starts from the hip and shoulder lines (any yaw) and the joints at rest,
+    without it the root starts from the hip and shoulder lines (any yaw), shoulders/hips/elbows/knees
+    from the observed limb directions and the other joints at rest,
     and every frame gets a second try warm-started from the previous frame's solution (the lower
     cost wins). iterations: LM steps of the first round; each of the `smooth_rounds` later rounds
     (temporal smoothness on) runs half as many.
@@ -273,7 +355,7 @@ def solve_ik(shape: body.BodyShape, landmarks, weights, init_qpos=None, iteratio
         return np.zeros((0, _NQ))
     if init_qpos is None:
         pos, root_q = _root_from_landmarks(lm, w)
-        quats = np.concatenate([root_q[:, None], quat.identity((T, nj))], 1)
+        quats = np.concatenate([root_q[:, None], _init_limbs(lm, w, root_q)], 1)
     else:
         pos = init_qpos[:, :3].copy()
         quats = quat.normalize(np.concatenate([init_qpos[:, 3:7][:, None], init_qpos[:, 7:].reshape(T, nj, 4)], 1))
@@ -291,8 +373,8 @@ def solve_ik(shape: body.BodyShape, landmarks, weights, init_qpos=None, iteratio
         for c in range(0, T, CHUNK):
             sl = slice(c, c + CHUNK)
             cut = (lambda n: None if n is None else tuple(a[sl] for a in n))  # noqa: E731
-            problem = _Problem(shape, lm[sl], sqrt_w[sl], cut(nb_prev), cut(nb_next), reg_w, limits,
-                               weights_cfg.limit_weight, smooth_w)
+            nbs = [] if nb_prev is None else [cut(nb_prev), cut(nb_next)]
+            problem = _Problem(shape, lm[sl], sqrt_w[sl], nbs, reg_w, limits, weights_cfg.limit_weight, smooth_w)
             p, q, cost = _levenberg_marquardt(problem, pos[sl], quats[sl], n_iter)
             out_p.append(p)
             out_q.append(q)
