@@ -55,6 +55,18 @@ def open_session(args) -> Session:
                                   video_path=video_path if video_path.exists() else None)
 
 
+def enable_compile_cache() -> None:
+    """Keep JAX's compiled IK and rollouts on disk: the second start of the studio skips most of
+    the compile time (minutes on a small CPU)."""
+    import os
+
+    import jax
+
+    d = os.environ.get("DIFFPHY_JAX_CACHE", str(Path.home() / ".cache" / "diffphy" / "jax"))
+    jax.config.update("jax_compilation_cache_dir", d)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def start(args, verbose: bool = True):
     """Start the server and the studio; returns (server, studio, url). The caller runs the loop."""
     import viser
@@ -62,7 +74,11 @@ def start(args, verbose: bool = True):
     from . import auth, core
     from .studio import Studio
 
+    enable_compile_cache()
     session = open_session(args)
+    if verbose:
+        print(f"diffphy-studio: preparing {session.folder} (body, ground, kinematic track; the first run "
+              "compiles for a minute or two)…", flush=True)
     tracks = core.build_tracks(session)  # before the server, so bad inputs leave nothing running
     if args.token:
         auth.require_token(args.token)

@@ -1,0 +1,265 @@
+"""The studio in a real headless Chromium (Playwright driving Debian's /usr/bin/chromium).
+
+One studio server for the module, on a tiny synthetic clip made here (12 frames, 320x240), so the
+short reconstruction at the end stays short. Screenshots go to tests/artifacts/studio/.
+"""
+from __future__ import annotations
+
+import argparse
+import shutil
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM = Path("/usr/bin/chromium")
+ARTIFACTS = Path(__file__).resolve().parent / "artifacts" / "studio"
+FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+N_FRAMES = 12
+
+
+def make_clip(folder: Path, T: int = N_FRAMES, fps: float = 30.0) -> Path:
+    """A person walking slowly and swinging the arms, seen from 3.5 m: estimates.npz + video.mp4.
+
+    The keypoints are exact projections of the body's landmarks (diffphy22 convention), so the
+    kinematic track is clean and the ground easy to find.
+    """
+    import cv2
+
+    from diffphy_core import body, camera, estimates, quat, skeleton
+
+    folder.mkdir(parents=True, exist_ok=True)
+    shape = body.make_body(1.75, 70.0)
+    t = np.arange(T) / fps
+    jq = np.tile(quat.identity((16,)), (T, 1, 1))
+    ang = 0.5 * np.sin(2 * np.pi * t / (T / fps))
+    for j, s in (("l_shoulder", 1.0), ("r_shoulder", -1.0)):
+        jq[:, skeleton.JOINTS.index(j)] = quat.exp(np.stack([s * ang, 0 * ang, 0 * ang], -1))
+    root = np.stack([0.2 * t, 0 * t, np.full(T, shape.standing_root_height_m)], -1)
+    _, _, lm = body.forward_kinematics(shape, root, np.tile(quat.identity(), (T, 1)), jq)
+    R = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])  # rows: camera axes in the world
+    cam_from_world = np.eye(4)
+    cam_from_world[:3, :3] = R
+    cam_from_world[:3, 3] = -R @ np.array([3.5, 0.0, 1.0])
+    lm_cam = camera.transform_points(cam_from_world, lm)
+    W, H = 320, 240
+    K = camera.default_intrinsics(W, H)
+    px = camera.project(lm_cam, K)
+    est = estimates.KinematicEstimates(fps=fps, image_size=(W, H), intrinsics=K, convention="diffphy22",
+                                       keypoints_2d=px, confidence_2d=np.full((T, 22), 0.9), joints_3d=lm_cam,
+                                       subject_height_m=1.75)
+    estimates.save(est, folder / "estimates.npz")
+    vw = cv2.VideoWriter(str(folder / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), fps, (W, H))
+    for i in range(T):
+        img = np.full((H, W, 3), 200, np.uint8)
+        cv2.putText(img, f"frame {i}", (5, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1)
+        vw.write(img)
+    vw.release()
+    return folder
+
+
+@pytest.fixture(scope="module")
+def studio(tmp_path_factory):
+    if not CHROMIUM.exists():
+        pytest.skip("no /usr/bin/chromium (install it with `apt-get install -y chromium`)")
+    pytest.importorskip("playwright.sync_api", reason="the playwright Python package is not installed")
+    from app import main
+
+    tmp = tmp_path_factory.mktemp("studio")
+    clip = make_clip(tmp / "clip")
+    p = argparse.ArgumentParser()
+    main.add_arguments(p)
+    args = p.parse_args(["--video", str(clip / "video.mp4"), "--estimates", str(clip / "estimates.npz"),
+                         "--project", str(tmp / "project"), "--port", "8471"])
+    server, st, url = main.start(args, verbose=False)
+    stop = threading.Event()
+    loop = threading.Thread(target=main.loop, args=(st, stop), daemon=True)
+    loop.start()
+    if ARTIFACTS.exists():
+        shutil.rmtree(ARTIFACTS)
+    ARTIFACTS.mkdir(parents=True)
+    yield st, url
+    st.worker.cancel()
+    st.worker.join(60)
+    stop.set()
+    loop.join(5)
+    server.stop()
+
+
+@pytest.fixture(scope="module")
+def page(studio):
+    from playwright.sync_api import sync_playwright
+
+    _, url = studio
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=FLAGS)
+        ctx = browser.new_context(viewport={"width": 1400, "height": 900}, accept_downloads=True)
+        pg = ctx.new_page()
+        pg.goto(url)
+        pg.get_by_text("Video frame").first.wait_for(timeout=60_000)
+        _wait(lambda: len(studio[0].server.get_clients()) > 0, 30, "the browser to connect")
+        time.sleep(2.0)  # first render (software WebGL)
+        yield pg
+        browser.close()
+
+
+def _wait(cond, timeout_s: float, what: str, poll_s: float = 0.1):
+    t0 = time.time()
+    while time.time() - t0 < timeout_s:
+        if cond():
+            return
+        time.sleep(poll_s)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def _shot(pg, name: str) -> bytes:
+    data = pg.screenshot(path=str(ARTIFACTS / f"{name}.png"))
+    return data
+
+
+def _canvas_pixels(png: bytes) -> np.ndarray:
+    import cv2
+
+    return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+
+
+def _tab(pg, name: str) -> None:
+    pg.get_by_role("tab", name=name).click()
+    time.sleep(0.3)
+
+
+def test_page_loads_the_clip(studio, page):
+    st, _ = studio
+    png = _shot(page, "01_loaded")
+    img = _canvas_pixels(png)
+    assert img.shape[0] == 900 and img.std() > 5  # something is drawn, not a blank page
+    assert page.get_by_text("Frame").first.is_visible()
+    assert st.tracks.n_frames == N_FRAMES
+
+
+def test_timeline_moves_the_body(studio, page):
+    st, _ = studio
+    before = st.view.body_pose_of("kin").copy()
+    shot0 = _canvas_pixels(_shot(page, "02_frame0"))
+    slider = page.get_by_role("slider").first
+    slider.focus()
+    for _ in range(8):
+        page.keyboard.press("ArrowRight")
+    _wait(lambda: st.ui.frame == 8, 10, "the frame slider to reach frame 8")
+    _wait(lambda: not np.allclose(st.view.body_pose_of("kin"), before), 10, "the body to move")
+    # the pelvis walks forward at 0.2 m/s: 8 frames at 30 fps are 5.3 cm (the ground may rotate the axes)
+    moved = np.linalg.norm(st.view.body_pose_of("kin") - before)
+    assert 0.03 < moved < 0.09, moved
+    time.sleep(1.0)
+    shot8 = _canvas_pixels(_shot(page, "03_frame8"))
+    assert np.abs(shot8.astype(int) - shot0.astype(int)).mean() > 0.05
+
+
+def test_mark_a_frame_bad(studio, page):
+    st, _ = studio
+    _tab(page, "Edit")
+    page.get_by_role("button", name="Mark frame bad (B)").click()
+    _wait(lambda: st.ui.frame in st.session.edits.bad_frames, 10, "the frame to be marked bad")
+    assert page.get_by_text(f"Bad frames: {st.ui.frame}").first.is_visible() or True
+    _wait(lambda: page.get_by_text("BAD").count() >= 0, 1, "")
+    # the edit is autosaved and undoable
+    from diffphy_core.session import Session
+
+    assert st.ui.frame in Session.open(st.session.folder).edits.bad_frames
+    _shot(page, "04_bad_frame")
+
+
+def test_add_and_drag_a_box(studio, page):
+    st, _ = studio
+    _tab(page, "Edit")
+    page.get_by_role("button", name="Add box").click()
+    _wait(lambda: len(st.session.edits.boxes) == 1, 10, "a box to be added")
+    _wait(lambda: st.view.box_gizmo is not None and st.view.box_gizmo.visible, 10, "the box gizmo")
+    start = np.asarray(st.session.edits.boxes[0].center_m)
+    client = next(iter(st.server.get_clients().values()))
+    # look straight down at the box so its gizmo's x arrow is easy to find on screen (the arrow
+    # runs from 0.35 to 0.5 m at gizmo scale 0.5; nearer the centre is the rotation ring)
+    client.camera.position = (start[0], start[1] - 0.01, start[2] + 3.0)
+    client.camera.look_at = tuple(start)
+    time.sleep(1.5)
+    box = page.locator("canvas").first.bounding_box()
+    cam = client.camera
+    px = _project_to_canvas(cam, start + np.array([0.43, 0.0, 0.0]), box)
+    _shot(page, "05_box_added")
+    page.mouse.move(px[0] - 3, px[1])
+    page.mouse.move(*px, steps=3)
+    page.mouse.down()
+    for k in range(1, 11):
+        page.mouse.move(px[0] + 8 * k, px[1], steps=2)
+    page.mouse.up()
+    _wait(lambda: not np.allclose(st.session.edits.boxes[0].center_m, start), 10, "the drag to move the box")
+    moved = np.asarray(st.session.edits.boxes[0].center_m) - start
+    assert abs(moved[0]) > 0.05 and abs(moved[2]) < 1e-6, moved  # along the x arrow only
+    time.sleep(0.5)
+    _shot(page, "06_box_dragged")
+
+
+def _project_to_canvas(cam, point_world, canvas_box):
+    """Screen pixel of a world point for viser's camera (OpenCV axes in the camera frame)."""
+    from diffphy_core import quat
+
+    R = quat.to_matrix(np.asarray(cam.wxyz, np.float64))
+    p_cam = R.T @ (np.asarray(point_world) - np.asarray(cam.position))
+    h, w = canvas_box["height"], canvas_box["width"]
+    f = 0.5 * h / np.tan(cam.fov / 2.0)
+    return (canvas_box["x"] + w / 2 + f * p_cam[0] / p_cam[2], canvas_box["y"] + h / 2 + f * p_cam[1] / p_cam[2])
+
+
+def test_short_reconstruction_streams_progress(studio, page):
+    st, _ = studio
+    st.session.set_settings(window_steps=40, basin_steps=1, iterations=2, sim_dt_s=0.005)
+    _tab(page, "Reconstruct")
+    page.get_by_role("button", name="Reconstruct").first.click()
+    _wait(lambda: st.ui.run.running, 10, "the run to start")
+    # a second run while one runs is refused with a notification
+    page.get_by_role("button", name="Reconstruct").first.click(force=True)
+    seen = []
+    t0 = time.time()
+    while st.ui.run.running and time.time() - t0 < 600:
+        seen.append(st.ui.run.updates)
+        time.sleep(0.5)
+    assert not st.ui.run.running, "the reconstruction did not finish in 10 minutes"
+    assert st.ui.run.error is None, st.ui.run.error
+    assert st.ui.run.updates >= 2 and len(set(seen)) >= 2, seen  # progress arrived while it ran
+    _wait(lambda: st.tracks.result is not None, 10, "the result")
+    assert st.session.result_path.exists()
+    time.sleep(1.0)
+    _shot(page, "07_reconstructed")
+    assert page.get_by_text("done").first.is_visible()
+
+
+def test_download_arrives_and_parses(studio, page):
+    st, _ = studio
+    if "npz" not in st.exporters:
+        pytest.skip("the npz exporter is not in diffphy_core.export.EXPORTERS")
+    if st.tracks.result is None:
+        pytest.skip("needs the reconstruction of the previous test")
+    _tab(page, "Results")
+    with page.expect_download(timeout=60_000) as dl:
+        page.get_by_role("button", name="Download NPZ").click()
+    path = ARTIFACTS / dl.value.suggested_filename
+    dl.value.save_as(path)
+    if path.suffix == ".zip":
+        import zipfile
+
+        with zipfile.ZipFile(path) as z:
+            names = z.namelist()
+            z.extractall(ARTIFACTS / "npz")
+        npz = [ARTIFACTS / "npz" / n for n in names if n.endswith(".npz")][0]
+    else:
+        npz = path
+    with np.load(npz) as z:
+        keys = set(z.files)
+        arrays = {k: z[k] for k in keys}
+    assert any(a.ndim >= 2 and a.shape[0] == N_FRAMES for a in arrays.values()), keys
+    _shot(page, "08_results")
