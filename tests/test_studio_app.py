@@ -1,0 +1,142 @@
+"""Studio parts that need no browser: the access-token gate (real HTTP and websocket requests
+against a real viser server), capsule meshes, bad-frame ranges, upload format errors, the worker's
+refusal of a second run, argument checks."""
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+import urllib.error
+import urllib.request
+
+import numpy as np
+import pytest
+
+from app import auth, main, meshes, panels, studio, worker
+from app.state import RunStatus
+from diffphy_core import body
+from diffphy_core.errors import InputError
+
+
+@pytest.fixture
+def token_server():
+    import viser
+
+    auth.require_token("s3cret-token")
+    server = viser.ViserServer(host="127.0.0.1", port=8497, verbose=False)
+    yield f"127.0.0.1:{server.get_port()}"
+    server.stop()
+    auth.require_token(None)
+
+
+def _get(url, headers=None):
+    req = urllib.request.Request(url, headers=headers or {})
+    try:
+        with urllib.request.urlopen(req, timeout=10) as r:
+            return r.status, dict(r.headers), r.read()
+    except urllib.error.HTTPError as e:
+        return e.code, dict(e.headers), e.read()
+
+
+def test_token_gate_refuses_without_and_admits_with_token(token_server):
+    status, _, body_ = _get(f"http://{token_server}/")
+    assert status == 403 and b"token" in body_
+    assert _get(f"http://{token_server}/?token=wrong")[0] == 403
+    status, headers, page = _get(f"http://{token_server}/?token=s3cret-token")
+    assert status == 200 and b"<html" in page.lower()
+    cookie = headers["Set-Cookie"].split(";")[0]
+    assert cookie == "diffphy_token=s3cret-token" and "HttpOnly" in headers["Set-Cookie"]
+    # the cookie admits the page's assets and the websocket upgrade
+    assert _get(f"http://{token_server}/", {"Cookie": cookie})[0] == 200
+
+
+def test_token_gate_blocks_the_websocket(token_server):
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    with pytest.raises(InvalidStatus) as e:
+        connect(f"ws://{token_server}/", subprotocols=["viser-v1.1.1"], open_timeout=10)
+    assert e.value.response.status_code == 403
+    ws = connect(f"ws://{token_server}/", subprotocols=["viser-v1.1.1"], open_timeout=10,
+                 additional_headers={"Cookie": "diffphy_token=s3cret-token"})
+    ws.close()
+
+
+def test_capsule_mesh_spans_its_segment_plus_radius():
+    p0, p1, r = np.array([0.1, -0.2, 0.3]), np.array([0.4, 0.2, -0.1]), 0.05
+    m = meshes.capsule_mesh(p0, p1, r)
+    # every vertex lies at distance r from the segment (an independent point-segment distance)
+    d = p1 - p0
+    s = np.clip((m.vertices - p0) @ d / (d @ d), 0, 1)
+    dist = np.linalg.norm(m.vertices - (p0 + s[:, None] * d), axis=1)
+    np.testing.assert_allclose(dist, r, atol=1e-3 * r + 1e-9)
+    # and both end caps are reached
+    assert np.isclose(np.max((m.vertices - p0) @ d / np.linalg.norm(d)), np.linalg.norm(d) + r, atol=1e-6)
+
+
+def test_body_meshes_cover_every_capsule():
+    shape = body.make_body(1.6, 60.0)
+    bm = meshes.body_meshes(shape)
+    assert set(bm) == set(np.unique(shape.capsule_body).tolist())
+    # the pelvis mesh's lowest point: the hip capsule's bottom (z 0.05 - r in the pelvis frame)
+    v, _ = bm[0]
+    sel = shape.capsule_body == 0
+    lowest = min(min(ft[2], ft[5]) - r for ft, r in zip(shape.capsule_fromto_m[sel], shape.capsule_radius_m[sel]))
+    assert np.isclose(v[:, 2].min(), lowest, atol=1e-5)
+
+
+@pytest.mark.parametrize("frames, text", [([], "none"), ([3], "3"), ([3, 4, 5, 9], "3–5, 9"),
+                                          ([0, 2, 4, 5], "0, 2, 4–5")])
+def test_frame_ranges(frames, text):
+    assert panels.frame_ranges(frames) == text
+
+
+def test_unknown_upload_formats_are_explained(tmp_path):
+    p = tmp_path / "clip.txt"
+    p.write_text("hello")
+    with pytest.raises(InputError, match="unknown estimates format"):
+        studio.load_any_estimates(p)
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(InputError):
+        studio.load_any_estimates(bad)
+
+
+def test_worker_refuses_a_second_run_and_cancels(monkeypatch):
+    """A fake pipeline that runs until cancelled: the second start is refused, cancel ends it
+    with the best-so-far result the pipeline returns."""
+    from diffphy_core import pipeline
+
+    started = threading.Event()
+
+    def fake_reconstruct(est, scene, body, settings, progress, cancel):
+        class P:
+            window, n_windows, basin, iteration, loss, best_loss, qpos_frames = 0, 1, 0, 0, 2.0, 1.0, None
+        while not cancel():
+            progress(P())
+            started.set()
+            time.sleep(0.01)
+        return "best-so-far"
+
+    monkeypatch.setattr(pipeline, "reconstruct", fake_reconstruct)
+    done = []
+    w = worker.ReconstructWorker(RunStatus(), threading.RLock(), lambda q: None, lambda r, e: done.append((r, e)))
+    req = worker.RunRequest(est=None, scene=None, body=None, settings={"iterations": 2, "not_a_field": 1})
+    assert w.start(req)
+    assert started.wait(10)
+    assert not w.start(req)
+    t0 = time.time()
+    w.cancel()
+    w.join(5)
+    assert time.time() - t0 < 1.0 and not w.running
+    assert done == [("best-so-far", None)] and not w.status.running and w.status.updates >= 1
+    assert w.status.loss_history[0] == 1.0 and "cancelled" in w.status.message
+
+
+def test_video_without_estimates_is_refused(tmp_path):
+    p = argparse.ArgumentParser()
+    main.add_arguments(p)
+    args = p.parse_args(["--video", str(tmp_path / "v.mp4")])
+    with pytest.raises(InputError, match="needs its kinematic estimates"):
+        main.open_session(args)
+    assert main.main(["--video", str(tmp_path / "v.mp4")]) == 2
