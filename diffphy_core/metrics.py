@@ -308,11 +308,11 @@ def format_table(rep: dict, rows=("kinematics", "physics")) -> str:
     """Paper-style text table of a report (missing values as '–'); an "input" row comes first when
     the report has one."""
     rows = (("input",) if "input" in rep else ()) + tuple(rows)
-    cols = [(k, h) for k, h in TABLE_COLUMNS if any(k in rep.get(r, {}) for r in rows)]
+    cols = [(k, h) for k, h in TABLE_COLUMNS if any(k in (rep.get(r) or {}) for r in rows)]
     width = [max(len(h), 7) for _, h in cols]
     lines = ["".ljust(11) + "  ".join(h.rjust(w) for (_, h), w in zip(cols, width))]
     for r in rows:
-        vals = rep.get(r, {})
+        vals = rep.get(r) or {}
         cells = []
         for (k, _), w in zip(cols, width):
             v = vals.get(k)

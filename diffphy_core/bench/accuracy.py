@@ -37,6 +37,8 @@ def add_settings_args(p, window_steps: int = 960, basin_steps: int = 5, iteratio
     p.add_argument("--seed", type=int, default=0, help="random seed (basin hopping; noise of the noisy protocol)")
     p.add_argument("--json", type=Path, default=None, help="write the results here")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.add_argument("--kinematics-only", action="store_true",
+                   help="stop before the physics (body, ground and retargeted input only; fast)")
 
 
 def _require(module: str, why: str):
@@ -80,8 +82,13 @@ def machine_string() -> str:
     return ", ".join(parts)
 
 
-def reconstruct(est, settings, quiet: bool = False):
-    """The lead's pipeline with a progress line on stderr; returns (result, seconds)."""
+def reconstruct_and_score(est, settings, estimates_2d, reference, quiet: bool = False,
+                          kinematics_only: bool = False):
+    """Run the lead's pipeline on est and score it: (report, scene, seconds).
+
+    kinematics_only stops after pipeline.prepare (body, ground, retargeting: no physics), for quick
+    checks of the ground and the kinematic input; the report's "physics" is then None.
+    """
     pipeline = _require("diffphy_core.pipeline", "the benchmark")
 
     def progress(p):
@@ -90,10 +97,16 @@ def reconstruct(est, settings, quiet: bool = False):
                   f"loss {p.best_loss:.4g} ({p.elapsed_s:.0f} s)   ", end="", file=sys.stderr, flush=True)
 
     t0 = time.perf_counter()
+    if kinematics_only:
+        setup = pipeline.prepare(est)
+        rep = {"kinematics": metrics.track_metrics(setup.body, setup.kin_qpos_frames, setup.kin_landmarks_world,
+                                                   setup.scene, estimates_2d, reference, setup.bad_frames),
+               "physics": None}
+        return rep, setup.scene, time.perf_counter() - t0
     res = pipeline.reconstruct(est, scene=None, settings=settings, progress=progress, cancel=None)
     if not quiet:
         print(file=sys.stderr)
-    return res, time.perf_counter() - t0
+    return metrics.report(res, estimates=estimates_2d, reference=reference), res.scene, time.perf_counter() - t0
 
 
 def up_angle_deg(world_from_camera: np.ndarray, true_up_in_camera: np.ndarray) -> float:
@@ -161,11 +174,11 @@ def make_inputs(mocap: Path, protocol: str, seconds: float, start_s: float, seed
     return est, clean, world_from_camera
 
 
-def run_accuracy(mocap: Path, protocol: str, seconds: float, start_s: float, settings, quiet: bool = False) -> dict:
+def run_accuracy(mocap: Path, protocol: str, seconds: float, start_s: float, settings, quiet: bool = False,
+                 kinematics_only: bool = False) -> dict:
     t0 = time.perf_counter()
     est, clean, world_from_camera = make_inputs(mocap, protocol, seconds, start_s, settings.seed)
-    res, rec_s = reconstruct(est, settings, quiet)
-    rep = metrics.report(res, estimates=clean, reference=clean)
+    rep, scene, rec_s = reconstruct_and_score(est, settings, clean, clean, quiet, kinematics_only)
     true_up = np.asarray(world_from_camera)[2, :3]  # the mocap's z axis in the camera frame
     return {
         "benchmark": "accuracy", "protocol": protocol, "mocap": Path(mocap).name, "start_s": start_s,
@@ -173,7 +186,8 @@ def run_accuracy(mocap: Path, protocol: str, seconds: float, start_s: float, set
         "settings": dataclasses.asdict(settings),
         "input": metrics.estimates_metrics(est, clean),
         **rep,
-        "ground_angle_deg": up_angle_deg(res.scene.world_from_camera, true_up),
+        "kinematics_only": kinematics_only,
+        "ground_angle_deg": up_angle_deg(scene.world_from_camera, true_up),
         "reconstruct_s": rec_s, "wall_s": time.perf_counter() - t0, "machine": machine_string(),
     }
 
@@ -191,7 +205,8 @@ def register(bsub) -> None:
 
 def run(args) -> int:
     settings = make_settings(args)
-    out = run_accuracy(args.mocap, args.protocol, args.seconds, args.start_s, settings, args.quiet)
+    out = run_accuracy(args.mocap, args.protocol, args.seconds, args.start_s, settings, args.quiet,
+                       args.kinematics_only)
     write_and_print(out, args.json,
                     f"accuracy: {out['mocap']} {out['protocol']}, {out['frames']} frames @ {out['fps']:g} fps, "
                     f"ground {out['ground_angle_deg']:.2f} deg off, {out['wall_s']:.0f} s on {out['machine']}")

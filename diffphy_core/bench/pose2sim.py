@@ -24,7 +24,8 @@ import numpy as np
 from .. import metrics, skeleton, triangulate
 from ..errors import InputError
 from ..estimates import KinematicEstimates
-from .accuracy import add_settings_args, machine_string, make_settings, reconstruct, up_angle_deg, write_and_print
+from .accuracy import (add_settings_args, machine_string, make_settings, reconstruct_and_score, up_angle_deg,
+                       write_and_print)
 
 CALIB = "video/pose2sim_singleperson_Calib.qca.txt"
 KEYPOINTS = "keypoints/pose2sim_singleperson_{cam}_mediapipe_pose.npz"
@@ -88,7 +89,7 @@ def ground_height_m(world_from_camera: np.ndarray, cam: triangulate.CalibratedCa
 
 
 def run_pose2sim(data_dir: Path, camera_name: str, settings, frames: tuple[int, int] | None = None,
-                 run_mediapipe: bool = False, quiet: bool = False) -> dict:
+                 run_mediapipe: bool = False, quiet: bool = False, kinematics_only: bool = False) -> dict:
     t0 = time.perf_counter()
     data_dir = Path(data_dir)
     cams = triangulate.load_qca(data_dir / CALIB)
@@ -104,8 +105,7 @@ def run_pose2sim(data_dir: Path, camera_name: str, settings, frames: tuple[int, 
     cam = cams[camera_name]
     est = views[camera_name]
     ref = reference_estimates(pts_w, n_views, cam, est.fps, est.image_size)
-    res, rec_s = reconstruct(est, settings, quiet)
-    rep = metrics.report(res, estimates=est, reference=ref)
+    rep, scene, rec_s = reconstruct_and_score(est, settings, est, ref, quiet, kinematics_only)
     feet = [skeleton.BLAZEPOSE33.index(k) for k in FOOT_KEYPOINTS]
     foot_z = np.nanmin(pts_w[:, feet, 2], axis=1)
     return {
@@ -115,8 +115,9 @@ def run_pose2sim(data_dir: Path, camera_name: str, settings, frames: tuple[int, 
         "settings": dataclasses.asdict(settings),
         "input": metrics.estimates_metrics(est, ref),
         **rep,
-        "ground_angle_deg": up_angle_deg(res.scene.world_from_camera, cam.R[:, 2]),
-        "ground_height_m": ground_height_m(res.scene.world_from_camera, cam),
+        "kinematics_only": kinematics_only,
+        "ground_angle_deg": up_angle_deg(scene.world_from_camera, cam.R[:, 2]),
+        "ground_height_m": ground_height_m(scene.world_from_camera, cam),
         "foot_height_m": float(np.nanmedian(foot_z)) if np.isfinite(foot_z).any() else None,
         "triangulation_median_px": float(np.nanmedian(err)) if np.isfinite(err).any() else None,
         "reconstruct_s": rec_s, "wall_s": time.perf_counter() - t0, "machine": machine_string(),
@@ -152,7 +153,8 @@ def register(bsub) -> None:
 def run(args) -> int:
     settings = make_settings(args)
     data_dir = args.data_dir if args.data_dir is not None else default_data_dir()
-    out = run_pose2sim(data_dir, args.camera, settings, _frames(args.frames), args.run_mediapipe, args.quiet)
+    out = run_pose2sim(data_dir, args.camera, settings, _frames(args.frames), args.run_mediapipe, args.quiet,
+                       args.kinematics_only)
     write_and_print(out, args.json,
                     f"pose2sim: {out['camera']}, {out['frames']} frames @ {out['fps']:g} fps, ground "
                     f"{out['ground_angle_deg']:.2f} deg off the vertical, at {_m(out['ground_height_m'])} "
