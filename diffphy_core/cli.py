@@ -33,6 +33,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    from .jax_setup import configure
+
+    configure()
     try:
         return int(args.func(args) or 0)
     except DiffPhyError as e:

@@ -10,10 +10,16 @@ is why pyproject pins mujoco-mjx.
 """
 from __future__ import annotations
 
+import contextlib
+import io
 import types
 
 import jax
-from mujoco.mjx._src import solver as _solver
+
+# mujoco.mjx prints "Failed to import warp" when the optional MJWarp backend is absent; we never use it
+with contextlib.redirect_stdout(io.StringIO()):
+    from mujoco import mjx  # noqa: F401
+    from mujoco.mjx._src import solver as _solver
 
 _state = {"iterations": 4, "installed": False}
 

@@ -140,6 +140,16 @@ class WindowObjective:
         self._loss_fn = window_loss
         self._vg = jax.jit(jax.value_and_grad(window_loss, has_aux=True))
         self._fwd = jax.jit(window_loss)
+        self._batched_vg = None
+
+    def batched_value_and_grad(self, X, batched_args):
+        """Loss and gradient of B independent problems at once (vmap): X (B, n_vars), every arg with a
+        leading B axis. Returns (f (B,), g (B, n_vars)); the aux rollouts stay on the device."""
+        import jax
+
+        if self._batched_vg is None:
+            self._batched_vg = jax.jit(jax.vmap(jax.value_and_grad(lambda *a: self._loss_fn(*a)[0])))
+        return self._batched_vg(X, *batched_args)
 
     def value_and_grad(self, x, args):
         (f, aux), g = self._vg(x, *args)
@@ -148,6 +158,24 @@ class WindowObjective:
     def value(self, x, args):
         f, aux = self._fwd(x, *args)
         return float(f), aux
+
+
+_OBJECTIVES: dict = {}
+
+
+def cached_objective(setup, settings: Settings, plan: WindowPlan) -> WindowObjective:
+    """A compiled WindowObjective for this body, scene, camera and settings, reused within the
+    process (the studio's second run, the next clip of a batch with the same body); the persistent
+    JAX cache serves repeats across processes."""
+    compile_fields = (settings.kp, settings.kd, settings.w_root, settings.w_joint, settings.w_image,
+                      settings.w_limit, settings.solver_iterations)
+    key = (setup.body.to_json(), setup.scene.to_json(), tuple(np.asarray(setup.intrinsics).tolist()),
+           compile_fields, plan.frames, plan.steps_per_frame, plan.dt_s)
+    if key not in _OBJECTIVES:
+        while len(_OBJECTIVES) >= 4:
+            _OBJECTIVES.pop(next(iter(_OBJECTIVES)))
+        _OBJECTIVES[key] = WindowObjective(setup, settings, plan)
+    return _OBJECTIVES[key]
 
 
 def _window_args(setup, plan: WindowPlan, start: int, base_q0, base_v0, free_init: bool):
@@ -166,7 +194,7 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
 
     T = setup.kin_qpos_frames.shape[0]
     plan = plan_windows(T, setup.fps, settings)
-    obj = objective or WindowObjective(setup, settings, plan)
+    obj = objective or cached_objective(setup, settings, plan)
     rng = np.random.default_rng(settings.seed)
     n = plan.steps_per_frame
     t0 = time.time()

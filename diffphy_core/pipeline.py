@@ -88,13 +88,16 @@ def _settle_initial_height(setup: Setup) -> Setup:
 def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_mod.BodyShape | None = None,
                 settings: Settings = Settings(), progress: Callable[[Progress], None] | None = None,
                 cancel: Callable[[], bool] | None = None, setup: Setup | None = None,
-                bad_frames: np.ndarray | None = None) -> ReconstructionResult:
-    """Physics-based reconstruction of a clip. Cancel keeps the best motion so far."""
+                bad_frames: np.ndarray | None = None, objective=None) -> ReconstructionResult:
+    """Physics-based reconstruction of a clip. Cancel keeps the best motion so far.
+
+    `objective` (optimize.WindowObjective) reuses a compiled loss for the same body, scene and
+    settings; by default one is taken from the process-wide cache."""
     from . import sim
 
     setup = setup or prepare(est, scene, body, bad_frames)
     run_setup = _settle_initial_height(setup)
-    out = optimize(run_setup, settings, progress, cancel)
+    out = optimize(run_setup, settings, progress, cancel, objective)
     qpos_frames = out["qpos_frames"]
     if not np.all(np.isfinite(qpos_frames)):
         raise NumericalError("the simulation produced non-finite poses in every attempt; try a smaller sim step")

@@ -47,15 +47,18 @@ def build_spec(body: BodyShape, scene: Scene, options: SimOptions):
     spec.option.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
     # the body collides with the world only (contype 1 / conaffinity 0 on capsules): the rest pose
     # overlaps itself and self-collision made steps 4x slower in MJX (DESIGN.md)
+    # contact time constant at MuJoCo's stable minimum (2 steps, >= 4 ms): the default 20 ms lets an
+    # impact sink 2-3 cm into the ground, 4 ms about 1 cm
+    solref = [max(2 * options.dt_s, 0.004), 1.0]
     spec.worldbody.add_geom(name="ground", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[50, 50, 0.1],
                             contype=0, conaffinity=1, friction=[scene.friction, 0.005, 0.0001],
-                            rgba=[0.8, 0.8, 0.8, 1])
+                            solref=solref, rgba=[0.8, 0.8, 0.8, 1])
     for i, b in enumerate(scene.boxes):
         b.validate()
         spec.worldbody.add_geom(name=f"box_{i}_{b.name}", type=mujoco.mjtGeom.mjGEOM_BOX,
                                 pos=list(b.center_m), quat=list(b.quat_wxyz), size=list(b.half_size_m),
                                 contype=0, conaffinity=1, friction=[scene.friction, 0.005, 0.0001],
-                                rgba=[0.6, 0.45, 0.3, 1])
+                                solref=solref, rgba=[0.6, 0.45, 0.3, 1])
     return spec
 
 
@@ -89,9 +92,9 @@ class MjxRollout:
 
     def __init__(self, model, options: SimOptions, remat: bool = True):
         import jax
-        from mujoco import mjx
 
         from . import mjx_solver
+        from mujoco import mjx
 
         self.options = options
         self.model = model

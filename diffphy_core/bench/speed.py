@@ -1,0 +1,140 @@
+"""`diffphy bench speed --json OUT`: simulation and gradient speed on whatever machine runs it.
+
+Measured in one run on one body and window: the MuJoCo C floor (mj_step with the same PD law
+computed in numpy), the MJX forward rollout, MJX loss + gradient of one window (the optimiser's real
+objective, after compile), batched throughput (window-gradients per second) for several batch sizes,
+compile times and peak memory. Ratios to the paper's 5 s per loss + gradient and to the C floor.
+"""
+from __future__ import annotations
+
+import json
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+PAPER_LOSS_GRAD_S = 5.0
+
+
+def _median_time(fn, repeats: int) -> float:
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def run_speed(window_steps: int = 960, sim_dt_s: float = 0.001, batches=(1, 8, 64, 256), repeats: int = 3,
+              demo_seconds: float = 2.0, max_batch_s: float = 120.0, log=print) -> dict:
+    import jax
+    import jax.numpy as jnp
+    import mujoco
+
+    from .. import pipeline, sim, synth
+    from ..estimates import load
+    from ..optimize import Settings, WindowObjective, _window_args, plan_windows
+    from .accuracy import machine_string
+
+    jax.config.update("jax_enable_x64", True)
+    import tempfile
+
+    tmp = Path(tempfile.mkdtemp(prefix="diffphy-bench-"))
+    synth.make_demo(tmp, seed=0, seconds=demo_seconds)
+    est = load(tmp / "estimates.npz")
+    settings = Settings(window_steps=window_steps, sim_dt_s=sim_dt_s)
+    setup = pipeline._settle_initial_height(pipeline.prepare(est))
+    plan = plan_windows(setup.n_frames, setup.fps, settings)
+    S = plan.frames * plan.steps_per_frame
+    log(f"window: {plan.frames} frames x {plan.steps_per_frame} steps = {S} steps of {plan.dt_s * 1e3:.3f} ms")
+    out = {"machine": machine_string(), "window_steps": S, "sim_dt_s": plan.dt_s, "compile_s": {}, "throughput": {}}
+
+    t = time.perf_counter()
+    obj = WindowObjective(setup, settings, plan)
+    args = _window_args(setup, plan, 0, setup.kin_qpos_frames[0], setup.kin_qvel_frames[0], True)
+    x = np.zeros(obj.n_vars)
+    targets = np.asarray(obj.value(x, args)[1][3])  # the per-step PD targets of this window
+    out["compile_s"]["forward"] = time.perf_counter() - t
+
+    # MuJoCo C floor: the same model, PD law and targets, stepped in C (numpy PD per step)
+    m = obj.model
+    d = mujoco.MjData(m)
+
+    def c_roll():
+        d.qpos[:], d.qvel[:] = args[0], args[1]
+        for u in targets:
+            d.qfrc_applied[6:] = sim.pd_torque(d.qpos[7:].reshape(16, 4), u, settings.kp)
+            mujoco.mj_step(m, d)
+
+    out["mujoco_c_forward_s"] = _median_time(c_roll, repeats)
+    log(f"MuJoCo C forward       {out['mujoco_c_forward_s']:.3f} s")
+
+    roll = jax.jit(obj.rollout.rollout)
+    q0, v0, u = jnp.asarray(args[0]), jnp.asarray(args[1]), jnp.asarray(targets)
+    t = time.perf_counter()
+    jax.block_until_ready(roll(q0, v0, u))
+    out["compile_s"]["mjx_forward"] = time.perf_counter() - t
+    out["mjx_forward_s"] = _median_time(lambda: jax.block_until_ready(roll(q0, v0, u)), repeats)
+    log(f"MJX forward            {out['mjx_forward_s']:.3f} s")
+
+    t = time.perf_counter()
+    obj.value_and_grad(x, args)
+    out["compile_s"]["loss_grad"] = time.perf_counter() - t
+    out["loss_grad_s"] = _median_time(lambda: obj.value_and_grad(x, args), repeats)
+    log(f"MJX loss + gradient    {out['loss_grad_s']:.3f} s  (compile {out['compile_s']['loss_grad']:.1f} s)")
+
+    rng = np.random.default_rng(0)
+    for B in batches:
+        X = jnp.asarray(0.01 * rng.normal(size=(B, obj.n_vars)))
+        bargs = tuple(jnp.broadcast_to(jnp.asarray(a), (B,) + np.shape(a)) for a in args)
+        try:
+            t = time.perf_counter()
+            jax.block_until_ready(obj.batched_value_and_grad(X, bargs))
+            c = time.perf_counter() - t
+            obj._batched_vg = None  # next batch size compiles afresh; keep this one's timing honest
+            obj.batched_value_and_grad(X, bargs)
+            dt = _median_time(lambda: jax.block_until_ready(obj.batched_value_and_grad(X, bargs)), max(1, repeats - 1))
+        except Exception as e:  # out of memory at large batches: record and stop growing
+            log(f"batch {B}: failed ({type(e).__name__}: {str(e)[:120]})")
+            out["throughput"][str(B)] = None
+            break
+        out["compile_s"][f"batch_{B}"] = c
+        out["throughput"][str(B)] = B / dt
+        log(f"batch {B:4d}: {dt:.3f} s per batch, {B / dt:8.1f} window-gradients/s (compile {c:.1f} s)")
+        if dt > max_batch_s:
+            break
+    out["peak_rss_mb"] = _peak_rss_mb()
+    out["ratio_paper_loss_grad"] = PAPER_LOSS_GRAD_S / out["loss_grad_s"]
+    out["ratio_loss_grad_to_c_forward"] = out["loss_grad_s"] / out["mujoco_c_forward_s"]
+    out["ratio_mjx_forward_to_c_forward"] = out["mjx_forward_s"] / out["mujoco_c_forward_s"]
+    best = max((v for v in out["throughput"].values() if v), default=None)
+    log(f"paper: {PAPER_LOSS_GRAD_S:.1f} s per loss+gradient -> this machine is {out['ratio_paper_loss_grad']:.1f}x faster "
+        f"for one window" + (f", {best * PAPER_LOSS_GRAD_S:.0f}x batched" if best else ""))
+    log(f"C floor: MJX forward {out['ratio_mjx_forward_to_c_forward']:.1f}x, loss+gradient "
+        f"{out['ratio_loss_grad_to_c_forward']:.1f}x the C forward rollout; peak RSS {out['peak_rss_mb']:.0f} MB")
+    return out
+
+
+def register(bsub) -> None:
+    p = bsub.add_parser("speed", help="MuJoCo C floor, MJX forward, loss+gradient, batched throughput")
+    p.add_argument("--window-steps", type=int, default=960)
+    p.add_argument("--sim-dt", type=float, default=0.001, help="simulation step, seconds")
+    p.add_argument("--batches", default="1,8,64,256", help="comma-separated batch sizes")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--json", type=Path)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    batches = tuple(int(b) for b in args.batches.split(",") if b)
+    out = run_speed(args.window_steps, args.sim_dt, batches, args.repeats, log=lambda s: print(s, flush=True))
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2))
+        print(f"wrote {args.json}", file=sys.stderr)
+    return 0

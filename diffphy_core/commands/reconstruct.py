@@ -1,0 +1,89 @@
+"""`diffphy reconstruct ESTIMATES.npz [--video V] [--out DIR] [--reference GT.npz] ...`"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def register(sub) -> None:
+    from ..optimize import Settings
+
+    d = Settings()
+    p = sub.add_parser("reconstruct", help="physics-based reconstruction of a clip (writes result.npz + metrics.json)")
+    p.add_argument("estimates", help="KinematicEstimates .npz (see `diffphy import`)")
+    p.add_argument("--video", help="the clip's video (checks the frame count)")
+    p.add_argument("--out", default="out", help="output folder (default: out)")
+    p.add_argument("--reference", help="ground truth (KinematicEstimates .npz) for MPJPE-G/MPJPE/PA")
+    p.add_argument("--window-steps", type=int, default=d.window_steps)
+    p.add_argument("--basin-steps", type=int, default=d.basin_steps)
+    p.add_argument("--iterations", type=int, default=d.iterations, help="BFGS iterations per basin")
+    p.add_argument("--sim-dt", type=float, default=d.sim_dt_s, help="simulation step, seconds")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--seconds", type=float, help="only the first S seconds of the clip")
+    p.add_argument("--height", type=float, help="subject height, metres (overrides the estimate)")
+    p.add_argument("--mass", type=float, help="subject mass, kg (overrides the estimate)")
+    p.set_defaults(func=run)
+
+
+class TerminalProgress:
+    """One self-overwriting status line on stderr."""
+
+    def __init__(self, stream=sys.stderr):
+        self.stream = stream
+        self.last = 0.0
+
+    def __call__(self, p) -> None:
+        now = time.time()
+        if now - self.last < 0.2 and p.iteration:
+            return
+        self.last = now
+        frac = (p.window + min(1.0, (p.basin + p.iteration / max(1, self.iterations)) / max(1, self.basins))) / p.n_windows
+        bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
+        self.stream.write(f"\r[{bar}] window {p.window + 1}/{p.n_windows} basin {p.basin + 1} it {p.iteration:3d} "
+                          f"loss {p.best_loss:.5g}  {p.elapsed_s:6.1f}s ")
+        self.stream.flush()
+
+
+def run(args) -> int:
+    from .. import estimates as est_mod
+    from .. import metrics, pipeline
+    from ..body import body_from_estimates
+    from ..optimize import Settings
+
+    n_video = None
+    if args.video:
+        from .. import video
+
+        n_video = video.probe(args.video).n_frames
+    est = est_mod.load(args.estimates, n_video_frames=n_video)
+    if args.seconds:
+        est = est.slice(0, max(2, int(round(args.seconds * est.fps)) + 1))
+    ref = None
+    if args.reference:
+        ref = est_mod.load(args.reference)
+        if args.seconds:
+            ref = ref.slice(0, est.n_frames)
+    settings = Settings(window_steps=args.window_steps, basin_steps=args.basin_steps, iterations=args.iterations,
+                        sim_dt_s=args.sim_dt, seed=args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    body = body_from_estimates(est, args.height, args.mass) if (args.height or args.mass) else None
+    setup = pipeline.prepare(est, body=body)
+    bar = TerminalProgress()
+    bar.iterations, bar.basins = settings.iterations, settings.basin_steps
+    print(f"{est.n_frames} frames at {est.fps:g} fps; body {setup.body.height_m:.2f} m, {setup.body.mass_kg:.1f} kg; "
+          f"prepared in {time.time() - t0:.1f}s", file=sys.stderr)
+    res = pipeline.reconstruct(est, settings=settings, progress=bar, setup=setup)
+    sys.stderr.write("\n")
+    res.save(out / "result.npz")
+    rep = metrics.report(res, est, ref)
+    rep["wall_s"] = time.time() - t0
+    (out / "metrics.json").write_text(json.dumps(rep, indent=2))
+    print(metrics.format_table(rep) if hasattr(metrics, "format_table") else json.dumps(rep, indent=2))
+    print(f"wrote {out / 'result.npz'} and {out / 'metrics.json'} ({rep['wall_s']:.1f}s)")
+    return 0

@@ -1,0 +1,70 @@
+"""Shared test setup: float64 JAX, a persistent compilation cache in a temp dir (compiles dominate
+small tests), and session-wide fixtures so each MJX function is compiled once per run."""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("DIFFPHY_JAX_CACHE", str(Path(tempfile.gettempdir()) / "diffphy-test-jax-cache"))
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_compilation_cache_dir", os.environ["DIFFPHY_JAX_CACHE"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def shared_data_or_skip() -> Path:
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"needs the shared data folder {SHARED_DATA} (absent here)")
+    return SHARED_DATA
+
+
+#: tiny optimisation settings that still exercise windows, basins and stitching
+TINY = dict(window_steps=42, overlap_frames=2, basin_steps=2, iterations=3, sim_dt_s=0.005)
+
+
+@pytest.fixture(scope="session")
+def demo_dir(tmp_path_factory) -> Path:
+    """A 1 s built-in demo clip (video, estimates, ground truth), made by the project's generator."""
+    from diffphy_core import synth
+
+    out = tmp_path_factory.mktemp("demo")
+    synth.make_demo(out, seed=0, seconds=1.0)
+    return out
+
+
+@pytest.fixture(scope="session")
+def demo_estimates(demo_dir):
+    from diffphy_core import estimates
+
+    return estimates.load(demo_dir / "estimates.npz")
+
+
+@pytest.fixture(scope="session")
+def demo_setup(demo_estimates):
+    from diffphy_core import pipeline
+
+    return pipeline.prepare(demo_estimates.slice(0, 16))
+
+
+@pytest.fixture(scope="session")
+def tiny_settings():
+    from diffphy_core.optimize import Settings
+
+    return Settings(**TINY)
+
+
+@pytest.fixture(scope="session")
+def tiny_objective(demo_setup, tiny_settings):
+    """The compiled window loss + gradient for the demo setup at TINY settings (compiled once)."""
+    from diffphy_core import optimize
+
+    plan = optimize.plan_windows(demo_setup.n_frames, demo_setup.fps, tiny_settings)
+    return optimize.WindowObjective(demo_setup, tiny_settings, plan)

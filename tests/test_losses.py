@@ -1,0 +1,54 @@
+"""Losses on hand-computed cases."""
+import jax.numpy as jnp
+import numpy as np
+
+from diffphy_core import losses, quat
+
+
+def test_root_loss_mean_squared_distance():
+    a = jnp.zeros((2, 3))
+    b = jnp.array([[0.3, 0.0, 0.4], [0.0, 0.0, 0.0]])  # distances 0.5 and 0
+    assert np.isclose(float(losses.root_loss(a, b)), (0.25 + 0.0) / 2)
+
+
+def test_joint_loss_is_half_angle_and_masks_frames():
+    # joint 0 rotated by 0.6 rad about z in frame 0 -> arccos(|q.q̄|) = 0.3; frame 1 is masked
+    q_kin = jnp.asarray(quat.identity((2, 2)))
+    q_sim = q_kin.at[0, 0].set(jnp.array([np.cos(0.3), 0, 0, np.sin(0.3)]))
+    q_sim = q_sim.at[1, 1].set(jnp.array([0.0, 1.0, 0, 0]))  # 180 degrees, but masked
+    val = float(losses.joint_loss(q_sim, q_kin, jnp.array([1.0, 0.0])))
+    assert np.isclose(val, (0.3 + 0.0) / 2, atol=1e-6)
+    # sign of the quaternion does not matter (|q.q̄|)
+    val2 = float(losses.joint_loss(-q_sim, q_kin, jnp.array([1.0, 0.0])))
+    assert np.isclose(val2, val, atol=1e-6)
+
+
+def test_image_loss_confidence_weighted_pixels():
+    # camera = world; fx = fy = 100, centre (50, 50); a point at (0.1, 0, 1) projects to (60, 50)
+    pts = jnp.array([[[0.1, 0.0, 1.0], [0.0, 0.0, 2.0]]])
+    kp = jnp.array([[[63.0, 54.0], [50.0, 50.0]]])  # errors: 3-4-5 -> 25 px^2, and 0
+    conf = jnp.array([[1.0, 3.0 / 4.0]])
+    K = jnp.array([100.0, 100.0, 50.0, 50.0])
+    val = float(losses.image_loss(pts, kp, conf, jnp.ones(1), jnp.eye(4), K))
+    assert np.isclose(val, (1.0 * 25 + 0.75 * 0) / 1.75)
+    # an undetected (NaN) keypoint with confidence 0 contributes nothing
+    kp_nan = kp.at[0, 1].set(jnp.nan)
+    val_nan = float(losses.image_loss(pts, kp_nan, conf.at[0, 1].set(0.0), jnp.ones(1), jnp.eye(4), K))
+    assert np.isclose(val_nan, 25.0)
+
+
+def test_limit_loss_squared_violation():
+    lim = np.zeros((16, 3, 2))
+    lim[..., 0], lim[..., 1] = -1.0, 1.0
+    rv = np.zeros((1, 16, 3))
+    rv[0, 2, 1] = 1.5  # 0.5 over the upper limit
+    rv[0, 5, 0] = -1.2  # 0.2 under the lower limit
+    val = float(losses.limit_loss(jnp.asarray(quat.exp(rv)), jnp.asarray(lim)))
+    assert np.isclose(val, (0.25 + 0.04) / 48, atol=1e-8)
+
+
+def test_total_loss_uses_paper_weights():
+    w = losses.LossWeights()
+    assert (w.root, w.joint, w.image, w.limit) == (10.0, 0.1, 0.01, 0.01)
+    t = {"root": 1.0, "joint": 2.0, "image": 3.0, "limit": 4.0}
+    assert np.isclose(float(losses.total_loss(t, w)), 10 + 0.2 + 0.03 + 0.04)

@@ -1,0 +1,61 @@
+"""End to end on a short clip of the built-in demo: optimisation lowers the loss and the physics
+result skates and jitters less than its kinematic input."""
+import numpy as np
+import pytest
+
+from diffphy_core import metrics, pipeline
+from diffphy_core.errors import InputError
+
+
+@pytest.fixture(scope="module")
+def result(demo_setup, demo_estimates, tiny_settings, tiny_objective):
+    seen = []
+    res = pipeline.reconstruct(demo_estimates.slice(0, demo_setup.n_frames), settings=tiny_settings,
+                               setup=demo_setup, objective=tiny_objective, progress=seen.append)
+    return res, seen
+
+
+def test_loss_decreases_and_progress_streams(result):
+    res, seen = result
+    assert len(seen) > 5
+    assert {p.window for p in seen} == set(range(seen[0].n_windows))
+    w0 = [p.best_loss for p in seen if p.window == 0]
+    assert w0[-1] < 0.9 * w0[0]
+    assert all(p.qpos_frames is None or p.qpos_frames.shape == (res.n_frames, 71) for p in seen)
+
+
+def test_physics_is_continuous_and_plausible(result, demo_estimates, demo_dir):
+    from diffphy_core import estimates
+
+    res, _ = result
+    assert np.isfinite(res.qpos_frames).all()
+    # one continuous simulation: per-step root positions never jump at the window joins
+    step = np.linalg.norm(np.diff(res.qpos_steps[:, :3], axis=0), axis=1)
+    assert step.max() < 0.02
+    ref = estimates.load(demo_dir / "ground_truth.npz").slice(0, res.n_frames)
+    rep = metrics.report(res, demo_estimates.slice(0, res.n_frames), ref)
+    k, p = rep["kinematics"], rep["physics"]
+    assert p["tv"] < k["tv"]
+    assert p["foot_skate_pct"] <= k["foot_skate_pct"]
+    assert p["penetration_mm"] < 10
+    # kinetics: the ground carries the body on average
+    fz = res.contact_force_n[:, :3, 2].sum(1).mean()
+    assert 0.5 < fz / (res.body.mass_kg * 9.81) < 1.5
+
+
+def test_cancel_keeps_best_so_far(demo_setup, demo_estimates, tiny_settings, tiny_objective):
+    calls = {"n": 0}
+
+    def cancel():
+        calls["n"] += 1
+        return calls["n"] > 4
+
+    res = pipeline.reconstruct(demo_estimates.slice(0, demo_setup.n_frames), settings=tiny_settings,
+                               setup=demo_setup, objective=tiny_objective, cancel=cancel)
+    assert res.settings["cancelled"]
+    assert np.isfinite(res.qpos_frames).all()
+
+
+def test_bad_frame_mask_shape_is_checked(demo_estimates):
+    with pytest.raises(InputError):
+        pipeline.prepare(demo_estimates, bad_frames=np.zeros(3, bool))

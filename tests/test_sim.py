@@ -1,0 +1,137 @@
+"""Physics: MJX rollout vs MuJoCo C, stability, gradients vs finite differences, kinetics."""
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from diffphy_core import body, pipeline, quat, sim
+from diffphy_core.scene import Box, Scene
+
+
+def _c_rollout(model, qpos0, qvel0, targets, kp):
+    d = mujoco.MjData(model)
+    d.qpos[:], d.qvel[:] = qpos0, qvel0
+    out = []
+    for u in targets:
+        d.qfrc_applied[:] = 0
+        d.qfrc_applied[6:] = sim.pd_torque(d.qpos[7:].reshape(16, 4).copy(), u, kp)
+        mujoco.mj_step(model, d)
+        out.append(d.qpos.copy())
+    return np.array(out)
+
+
+@pytest.fixture(scope="module")
+def standing():
+    b = body.make_body(1.75, 70.0)
+    opts = sim.SimOptions(dt_s=0.002)
+    scene = Scene(boxes=[Box(center_m=(0.45, 0.0, 0.2), half_size_m=(0.2, 0.2, 0.2), name="crate")])
+    model = sim.build_model(b, scene, opts)
+    q0 = model.qpos0.copy()
+    q0[2] -= 0.001  # slightly in contact
+    return b, scene, opts, model, q0
+
+
+def test_mjx_matches_mujoco_c(standing):
+    b, scene, opts, model, q0 = standing
+    S = 150
+    t = np.arange(S) * opts.dt_s
+    u = np.zeros((S, 16, 3))
+    u[:, 4, 1] = -0.8 * np.sin(2 * np.pi * t)  # left shoulder swings
+    u[:, 10, 1] = -0.3 * (1 - np.cos(2 * np.pi * t))  # left hip flexes
+    roll = sim.MjxRollout(model, opts, remat=False)
+    qp, _ = jax.jit(roll.rollout)(jnp.asarray(q0), jnp.zeros(model.nv), jnp.asarray(u))
+    qc = _c_rollout(model, q0, np.zeros(model.nv), u, opts.kp)
+    err = np.abs(np.asarray(qp) - qc)
+    assert err[:, :3].max() < 2e-3, err[:, :3].max()  # root position, m
+    assert err[:, 7:].max() < 2e-2  # joint quaternion components
+    # and the motion is real: the shoulder moved by tens of degrees
+    assert quat.geodesic(qc[-50, 7 + 16:7 + 20], np.array([1.0, 0, 0, 0])) > 0.3
+
+
+@pytest.fixture(scope="module")
+def long_rollout(standing):
+    b, scene, opts, model, q0 = standing
+    roll = sim.MjxRollout(model, opts)
+    return jax.jit(roll.rollout)
+
+
+def test_limp_body_drops_and_rests(standing, long_rollout):
+    b, scene, opts, model, q0 = standing
+    limp = sim.SimOptions(dt_s=opts.dt_s, kp=0.0)
+    m2 = sim.build_model(b, Scene(), limp)
+    roll = jax.jit(sim.MjxRollout(m2, limp).rollout)
+    qd = q0.copy()
+    qd[3:7] = quat.exp(np.array([0.0, np.pi / 2, 0.0]))  # lying face down...
+    qd[2] += 0.05 - pipeline.lowest_surface_z(b, qd[None])[0]  # ...dropped from 5 cm
+    S = 2000  # 4 s
+    qp, qv = roll(jnp.asarray(qd), jnp.zeros(m2.nv), jnp.zeros((S, 16, 3)))
+    qp, qv = np.asarray(qp), np.asarray(qv)
+    assert np.isfinite(qp).all() and np.isfinite(qv).all()
+    low = pipeline.lowest_surface_z(b, qp[::10])
+    assert low.min() > -0.01, low.min()  # never more than 1 cm into the ground
+    assert np.abs(qv[-20:, :3]).max() < 0.05  # at rest at the end
+    assert qp[-1, 2] < qd[2] - 0.04  # it fell
+
+
+def test_pd_tracking_of_standing_motion_stays_bounded(standing, long_rollout, demo_dir):
+    b, scene, opts, model, q0 = standing
+    gt = np.load(demo_dir / "ground_truth.npz")["qpos_world"]
+    S = 2000  # 4 s at 2 ms, targets from the demo's squat/wave motion held at its end
+    idx = np.minimum((np.arange(S) * opts.dt_s * 30).astype(int), len(gt) - 1)
+    u = quat.log(gt[idx, 7:].reshape(S, 16, 4))
+    q0 = q0.copy()
+    q0[7:] = gt[0, 7:]
+    q0[2] -= pipeline.lowest_surface_z(b, q0[None])[0] + 0.001  # start 1 mm in contact
+    qp, qv = long_rollout(jnp.asarray(q0), jnp.zeros(model.nv), jnp.asarray(u))
+    qp, qv = np.asarray(qp), np.asarray(qv)
+    assert np.isfinite(qp).all()
+    assert np.abs(qv[:, 6:]).max() < 30.0  # rad/s: no explosion or chatter
+    assert pipeline.lowest_surface_z(b, qp[::10]).min() > -0.02
+
+
+def test_quiet_standing_ground_reaction_equals_body_weight(standing):
+    b, scene, opts, model, q0 = standing
+    S = 500
+    u = np.zeros((S, 16, 3))
+    d = mujoco.MjData(model)
+    d.qpos[:] = q0
+    qs, vs = [], []
+    for s in range(S):
+        qs.append(d.qpos.copy())
+        vs.append(d.qvel.copy())
+        d.qfrc_applied[:] = 0
+        d.qfrc_applied[6:] = sim.pd_torque(d.qpos[7:].reshape(16, 4).copy(), u[s], opts.kp)
+        mujoco.mj_step(model, d)
+    tau, F, cop = sim.kinetics(model, scene, np.array(qs), np.array(vs), u, opts)
+    weight = 70.0 * 9.81
+    fz = F[250:, 0, 2] + F[250:, 1, 2]  # both feet, after the first 0.5 s
+    assert abs(fz.mean() / weight - 1) < 0.05
+    assert np.allclose(F[250:, 3], 0)  # nothing touches the crate
+    # centre of pressure of each foot lies under that foot
+    lz = cop[250:, 0]
+    assert np.all(lz[:, 1] > 0) and np.all(cop[250:, 1, 1] < 0)
+
+
+def test_gradient_matches_finite_differences(tiny_objective, demo_setup):
+    obj = tiny_objective
+    plan = obj.plan
+    from diffphy_core.optimize import _window_args
+
+    setup = pipeline._settle_initial_height(demo_setup)
+    args = _window_args(setup, plan, 0, setup.kin_qpos_frames[0], setup.kin_qvel_frames[0], True)
+    rng = np.random.default_rng(0)
+    x = 0.02 * rng.normal(size=obj.n_vars)
+    f, g, aux = obj.value_and_grad(x, args)
+    assert np.all(np.isfinite(g))
+    # the feet are in contact during this window
+    assert (aux[0][:, 2] < setup.body.standing_root_height_m + 0.05).all()
+    F = plan.frames
+    knot = lambda k, j, c: k * 48 + j * 3 + c  # noqa: E731
+    dirs = [knot(1, 4, 1), knot(F // 2, 7, 0), knot(F, 0, 1), obj.n_knot + 0, obj.n_knot + 54 + 2]
+    for i in dirs:
+        e = np.zeros_like(x)
+        h = 1e-5
+        e[i] = h
+        fd = (obj.value(x + e, args)[0] - obj.value(x - e, args)[0]) / (2 * h)
+        assert abs(fd - g[i]) <= 1e-4 * max(abs(fd), 1e-3 * np.abs(g).max()), (i, fd, g[i])
