@@ -158,3 +158,14 @@ def test_shared_pose2sim_views_triangulate_to_about_16_px():
     feet = [pose2sim.skeleton.BLAZEPOSE33.index(k) for k in pose2sim.FOOT_KEYPOINTS]
     assert 0.0 < np.nanmedian(np.nanmin(pts[:, feet, 2], 1)) < 0.25
     assert 1.2 < np.nanmedian(pts[:, 0, 2]) < 1.9
+
+
+def test_floor_tilt_of_foot_points_on_a_tilted_plane():
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(-0.5, 0.5, size=(200, 2))
+    a = np.radians(4.0)
+    z = 0.1 + np.tan(a) * xy[:, 0]  # a plane tilted 4 deg about y
+    lifted = rng.uniform(0.05, 0.4, size=200) * (rng.uniform(size=200) < 0.5)  # swing feet above it
+    pts = np.column_stack([xy, z + lifted])
+    assert pose2sim.floor_tilt_deg(pts, lowest_fraction=0.3) == pytest.approx(4.0, abs=0.5)
+    assert pose2sim.floor_tilt_deg(pts[:5]) is None

@@ -12,6 +12,8 @@ ground_angle_deg: angle between the estimated ground's normal (result.scene) and
 calibration's vertical, both in the camera frame (target <= 3 deg). ground_height_m: height of the
 estimated ground in the calibration world, assuming the two planes are parallel (the subject
 stands on a raised platform, so about the triangulated feet's height is right, not 0).
+reference_floor_tilt_deg: tilt of a plane through the lowest triangulated foot keypoints (about
+1 deg on the Pose2Sim clip: the platform is level, so the calibration's vertical is the truth).
 """
 from __future__ import annotations
 
@@ -82,6 +84,18 @@ def reference_estimates(points_w: np.ndarray, n_views: np.ndarray, cam: triangul
                               joints_3d=pts_c)
 
 
+def floor_tilt_deg(foot_points_w: np.ndarray, lowest_fraction: float = 0.3) -> float | None:
+    """Tilt (degrees) from the calibration's horizontal of the least-squares plane through the
+    lowest `lowest_fraction` of the triangulated foot keypoints (N, 3) world: checks that the floor
+    the subject stands on is parallel to the calibration's z = 0 (a raised platform, but level)."""
+    p = foot_points_w[np.isfinite(foot_points_w).all(-1)]
+    if p.shape[0] < 10:
+        return None
+    low = p[p[:, 2] <= np.quantile(p[:, 2], lowest_fraction)]
+    n = np.linalg.svd(low - low.mean(0))[2][-1]
+    return float(np.degrees(np.arccos(min(1.0, abs(n[2])))))
+
+
 def ground_height_m(world_from_camera: np.ndarray, cam: triangulate.CalibratedCamera) -> float:
     """Height of the estimated ground in the calibration world (parallel planes assumed): the camera
     is world_from_camera[2, 3] above the estimated ground and center_m[2] above the calibration's."""
@@ -119,6 +133,7 @@ def run_pose2sim(data_dir: Path, camera_name: str, settings, frames: tuple[int, 
         "ground_angle_deg": up_angle_deg(scene.world_from_camera, cam.R[:, 2]),
         "ground_height_m": ground_height_m(scene.world_from_camera, cam),
         "foot_height_m": float(np.nanmedian(foot_z)) if np.isfinite(foot_z).any() else None,
+        "reference_floor_tilt_deg": floor_tilt_deg(pts_w[:, feet].reshape(-1, 3)),
         "triangulation_median_px": float(np.nanmedian(err)) if np.isfinite(err).any() else None,
         "reconstruct_s": rec_s, "wall_s": time.perf_counter() - t0, "machine": machine_string(),
     }
