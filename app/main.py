@@ -47,12 +47,28 @@ def open_session(args) -> Session:
                          "pass --estimates E.npz too (make them with `diffphy importer`).")
     if args.project is not None:
         return Session.open(args.project)
+    return demo_session()
+
+
+def demo_session() -> Session:
+    """The built-in demo clip's project, beside the demo (not inside it: the demo folder is
+    replaced whole when the generator changes). A project made from an older demo starts over."""
+    import filecmp
+    import shutil
+
     from diffphy_core import synth
 
     demo = Path(synth.ensure_builtin_demo())
+    folder = demo.parent / "studio-demo"
+    if (folder / SESSION_FILE).exists():
+        s = Session.open(folder)
+        if s.estimates_path is not None and s.estimates_path.exists() and \
+                filecmp.cmp(s.estimates_path, demo / "estimates.npz", shallow=False):
+            return s
+        shutil.rmtree(folder)
     video_path = demo / "video.mp4"
-    return Session.open_or_create(demo / "studio_project", estimates_path=demo / "estimates.npz",
-                                  video_path=video_path if video_path.exists() else None)
+    return Session.create(folder, estimates_path=demo / "estimates.npz",
+                          video_path=video_path if video_path.exists() else None)
 
 
 def enable_compile_cache() -> None:

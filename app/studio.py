@@ -57,6 +57,7 @@ class Studio:
         self._run_shown = -1
         self._metrics_text = None
         self._wire()
+        self._aim_initial_camera()
         self.view.on_box_gizmo = self._guarded_gizmo(self.on_box_gizmo)
         self.view.on_ground_gizmo = self._guarded_gizmo(self.on_ground_gizmo)
         session.listeners.append(self._on_session_change)
@@ -76,6 +77,18 @@ class Studio:
             except DiffPhyError as e:
                 self.notify(ev.client, "Not applied", str(e), "red")
         return cb
+
+    def _aim_initial_camera(self) -> None:
+        """Browsers open looking at the person from the front-left, 4 m away, from above the hips."""
+        root = np.asarray(self.tracks.kin_qpos[0, :3])
+        cam = np.asarray(self.tracks.world_from_camera)[:3, 3]
+        away = root[:2] - cam[:2]
+        away = away / max(np.linalg.norm(away), 1e-6)
+        side = np.array([-away[1], away[0]])
+        eye = root[:2] - 2.8 * away + 2.8 * side
+        self.server.initial_camera.position = (float(eye[0]), float(eye[1]), float(root[2]) + 1.2)
+        self.server.initial_camera.look_at = (float(root[0]), float(root[1]), float(root[2]) * 0.6)
+        self.server.initial_camera.up = (0.0, 0.0, 1.0)
 
     def _guarded_gizmo(self, fn):
         def cb(phase):

@@ -53,7 +53,7 @@ class SceneView:
         fov_y = 2.0 * np.arctan2(h / 2.0, float(intrinsics[1]))
         wxyz = quat.from_matrix(T[:3, :3])
         if self.frustum is None:
-            self.frustum = self.scene.add_camera_frustum("/camera", fov=fov_y, aspect=w / h, scale=0.4,
+            self.frustum = self.scene.add_camera_frustum("/camera", fov=fov_y, aspect=w / h, scale=0.7,
                                                          wxyz=wxyz, position=T[:3, 3], color=(30, 30, 30))
         else:
             self.frustum.wxyz, self.frustum.position = wxyz, T[:3, 3]

@@ -92,20 +92,28 @@ def studio(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def page(studio):
+def browser_context(studio):
     from playwright.sync_api import sync_playwright
 
-    _, url = studio
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=FLAGS)
-        ctx = browser.new_context(viewport={"width": 1400, "height": 900}, accept_downloads=True)
-        pg = ctx.new_page()
-        pg.goto(url)
-        pg.get_by_text("Video frame").first.wait_for(timeout=60_000)
-        _wait(lambda: len(studio[0].server.get_clients()) > 0, 30, "the browser to connect")
-        time.sleep(2.0)  # first render (software WebGL)
-        yield pg
+        yield browser.new_context(viewport={"width": 1400, "height": 900}, accept_downloads=True)
         browser.close()
+
+
+@pytest.fixture(scope="module")
+def page(studio, browser_context):
+    _, url = studio
+    pg = browser_context.new_page()
+    _open(pg, url, studio[0])
+    return pg
+
+
+def _open(pg, url, st):
+    pg.goto(url)
+    pg.get_by_text("Video frame").first.wait_for(timeout=60_000)
+    _wait(lambda: len(st.server.get_clients()) > 0, 30, "the browser to connect")
+    time.sleep(2.0)  # first render (software WebGL)
 
 
 def _wait(cond, timeout_s: float, what: str, poll_s: float = 0.1):
@@ -215,6 +223,20 @@ def _project_to_canvas(cam, point_world, canvas_box):
     return (canvas_box["x"] + w / 2 + f * p_cam[0] / p_cam[2], canvas_box["y"] + h / 2 + f * p_cam[1] / p_cam[2])
 
 
+def test_a_bad_upload_is_refused_and_keeps_the_state(studio, page, tmp_path):
+    st, _ = studio
+    before_tracks, before_name = st.tracks, st.session.estimates_name
+    bad = tmp_path / "evil name.npz"
+    bad.write_bytes(b"this is not an npz file")
+    _tab(page, "Files")
+    page.locator("input[type=file]").nth(1).set_input_files(str(bad))
+    page.get_by_text("Not applied").first.wait_for(timeout=30_000)
+    assert st.tracks is before_tracks and st.session.estimates_name == before_name
+    stored = st.session.folder / "inputs" / "uploads" / "evil_name.npz"
+    assert stored.exists()  # kept for inspection, inside the project, under a safe name
+    _shot(page, "06b_bad_upload")
+
+
 def test_short_reconstruction_streams_progress(studio, page):
     st, _ = studio
     st.session.set_settings(window_steps=40, basin_steps=1, iterations=2, sim_dt_s=0.005)
@@ -263,3 +285,47 @@ def test_download_arrives_and_parses(studio, page):
         arrays = {k: z[k] for k in keys}
     assert any(a.ndim >= 2 and a.shape[0] == N_FRAMES for a in arrays.values()), keys
     _shot(page, "08_results")
+
+
+def test_recording_download_is_a_viser_file(studio, page):
+    """The .viser recording: 8-byte size + zstd(8-byte msgpack length + msgpack + buffers)."""
+    import msgspec
+    import zstandard
+
+    st, _ = studio
+    _tab(page, "Results")
+    with page.expect_download(timeout=120_000) as dl:
+        page.get_by_role("button", name="Download recording (.viser)").click()
+    data = (ARTIFACTS / "rec.viser")
+    dl.value.save_as(data)
+    raw = data.read_bytes()
+    inner_size = int.from_bytes(raw[:8], "little")
+    inner = zstandard.ZstdDecompressor().decompress(raw[8:], max_output_size=inner_size)
+    n = int.from_bytes(inner[:8], "little")
+    meta = msgspec.msgpack.decode(inner[8:8 + n])
+    # one sleep of 1/fps per frame of the clip
+    assert abs(meta["durationSeconds"] - st.tracks.n_frames / st.ui.fps) < 1e-6
+    assert len(meta["messages"]) > st.tracks.n_frames
+
+
+def test_the_builtin_demo_opens(studio, browser_context):
+    """`diffphy-studio` with no arguments: the built-in demo clip (generated on first use)."""
+    from app import main
+    from diffphy_core import estimates
+
+    p = argparse.ArgumentParser()
+    main.add_arguments(p)
+    server, st, url = main.start(p.parse_args(["--port", "8481"]), verbose=False)
+    try:
+        demo_est = estimates.load(st.session.estimates_path)
+        assert st.tracks.n_frames == demo_est.n_frames and st.session.video_path.exists()
+        st.tick()
+        pg = browser_context.new_page()
+        _open(pg, url, st)
+        st.tick()
+        time.sleep(1.0)
+        img = _canvas_pixels(_shot(pg, "09_demo"))
+        assert img.std() > 5
+        pg.close()
+    finally:
+        server.stop()
