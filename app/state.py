@@ -63,7 +63,7 @@ class UiState:
     # flags read (and cleared) by the main loop
     frame_dirty: bool = True
     scene_dirty: bool = True  # ground, boxes, camera frustum
-    tracks_dirty: bool = True  # body or ground changed: recompute kinematics
+    body_dirty: bool = True  # body shape changed: rebuild the capsule meshes
     plots_dirty: bool = True
     run: RunStatus = dataclasses.field(default_factory=RunStatus)
     lock: threading.RLock = dataclasses.field(default_factory=threading.RLock)

@@ -100,7 +100,7 @@ class Studio:
 
     def _rebuild_all(self) -> None:
         with self.ui.lock:
-            self.view.set_body(self.tracks.body)
+            self.ui.body_dirty = True
             self.ui.scene_dirty = self.ui.frame_dirty = self.ui.plots_dirty = True
         self._sync_fields()
 
@@ -230,7 +230,7 @@ class Studio:
             shape = core.body_for(self.session, tr.est)
             if not (np.isclose(shape.height_m, tr.body.height_m) and np.isclose(shape.mass_kg, tr.body.mass_kg)):
                 tr = dataclasses.replace(tr, body=shape)
-                self.view.set_body(shape)
+                self.ui.body_dirty = True
             tr = dataclasses.replace(tr, est=self.session.load_estimates()) if "bad frames" in label else tr
             self.tracks = tr
             nb = len(e.boxes)
@@ -388,7 +388,7 @@ class Studio:
             if abs(info.n_frames - self.tracks.n_frames) > 1:
                 raise InputError(upload.name, f"has {info.n_frames} frames but the estimates have {self.tracks.n_frames}.",
                                  "upload the video the estimates were made from (or new estimates first).")
-            self.session.set_inputs(video_path=path)
+            self._replace_inputs(client, video_path=path)
         else:
             est = load_any_estimates(path)
             if self.session.video_path is not None:
@@ -396,11 +396,20 @@ class Studio:
             npz = path.with_suffix(".npz") if path.suffix != ".npz" else path
             if npz != path:
                 estimates_mod.save(est, npz)
-            self.session.set_inputs(estimates_path=npz)
-        self._reload(client)
+            self._replace_inputs(client, estimates_path=npz)
 
-    def _reload(self, client) -> None:
-        tr = core.build_tracks(self.session)
+    def _replace_inputs(self, client, **paths) -> None:
+        """Switch inputs; if the new clip cannot be prepared, go back to the old one untouched."""
+        snap = self.session.snapshot()
+        self.session.set_inputs(**paths)
+        try:
+            tr = core.build_tracks(self.session)
+        except Exception:
+            self.session.restore(snap)
+            raise
+        self._reload(client, tr)
+
+    def _reload(self, client, tr: Tracks) -> None:
         with self.ui.lock:
             self.tracks = tr
             self.frames.close()
@@ -423,9 +432,12 @@ class Studio:
             ui.frame_dirty = True
         with ui.lock:
             tr = self.tracks
-            scene_dirty, frame_dirty, plots_dirty = ui.scene_dirty, ui.frame_dirty, ui.plots_dirty
-            ui.scene_dirty = ui.frame_dirty = ui.plots_dirty = False
+            scene_dirty, frame_dirty, plots_dirty, body_dirty = ui.scene_dirty, ui.frame_dirty, ui.plots_dirty, ui.body_dirty
+            ui.scene_dirty = ui.frame_dirty = ui.plots_dirty = ui.body_dirty = False
             run = dataclasses.replace(ui.run, loss_history=list(ui.run.loss_history))
+        if body_dirty:
+            self.view.set_body(tr.body)
+            frame_dirty = True
         if scene_dirty:
             self.view.set_camera(tr.world_from_camera, tr.est.image_size, tr.est.intrinsics)
             self.view.set_boxes(self.session.edits.boxes, ui.selected_box)

@@ -224,6 +224,17 @@ class Session:
         self._redo.clear()
         self._changed("inputs")
 
+    def snapshot(self) -> dict:
+        """Everything `restore` needs to undo a failed input replacement."""
+        return copy.deepcopy({"estimates": self.estimates_name, "video": self.video_name,
+                              "result": self.result_name, "edits": self.edits,
+                              "undo": self._undo, "redo": self._redo})
+
+    def restore(self, snap: dict) -> None:
+        self.estimates_name, self.video_name, self.result_name = snap["estimates"], snap["video"], snap["result"]
+        self.edits, self._undo, self._redo = snap["edits"], snap["undo"], snap["redo"]
+        self._changed("restore")
+
     # ------------------------------------------------------------ edits (undoable)
     def edit(self, label: str, change: Callable[[Edits], None]) -> None:
         """Apply `change` to a copy of the edits; keep the old ones for undo; autosave."""

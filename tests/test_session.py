@@ -167,3 +167,17 @@ def test_sigkill_while_editing_leaves_a_loadable_project(tmp_path):
         assert s.undo() == "add box" and len(s.edits.boxes) == n - 1
         leftovers = [f for f in os.listdir(folder) if f.endswith(".tmp")]
         assert len(leftovers) <= 1  # at most the one temp file the kill interrupted
+
+
+def test_restore_after_a_failed_input_replacement(tmp_path):
+    s = _project(tmp_path)
+    s.set_bad_frames(2, 3)
+    snap = s.snapshot()
+    other = tmp_path / "other.npz"
+    other.write_bytes(b"other")
+    s.set_inputs(estimates_path=other)
+    assert s.estimates_name == "inputs/other.npz" and s.edits.bad_frames == [] and not s.can_undo
+    s.restore(snap)
+    r = Session.open(s.folder)
+    assert r.estimates_name == "inputs/my_estimates.npz" and r.edits.bad_frames == [2, 3]
+    assert r.undo() == "bad frames"
