@@ -63,31 +63,40 @@ def plane_cost(normal, offset_m, centres, radii, k: int = 20, clip_m: float = 0.
     return cost, g_n, float(np.sum(coef))
 
 
-def _robust_initial_plane(centres, radii, n0, iterations: int = 20, keep_m: float = 0.03):
-    """Plane through the body's lowest points: start from n0 and the low percentile of each frame's
-    lowest point (frames in the air don't count), then refit by SVD to the points of every frame
-    that lie near the current plane, re-selecting them under each new normal. The band starts wide
-    (the hint may be tens of degrees off) and narrows to keep_m.
+def _robust_initial_plane(centres, radii, n_prior, k: int = 20, iterations: int = 20, keep_m: float = 0.03,
+                          spread_prior_m: float = 0.03):
+    """Plane through the body's lowest points, its tilt anchored at n_prior where they don't tell.
 
-    This matters beyond a starting point: when the feet stay flat in one place, eq. 1 is zero for
-    any plane through 20 coplanar sole points, including planes pivoted about one sole's line, so
-    the fit keeps the tilt that all contact points together give."""
-    n = n0 / np.linalg.norm(n0)
+    Starting from n_prior and the low percentile of each frame's lowest point (frames in the air
+    don't count), each frame's k lowest points that lie near the current plane are selected (a band
+    that starts wide, the prior may be tens of degrees off, and narrows to keep_m) and their heights
+    along n_prior regressed on their two horizontal coordinates. A ridge term, as if the points
+    were also spread by spread_prior_m, keeps the slope that the points do not determine at the
+    prior's: contact points of a walk along one line form a narrow strip that fixes the tilt along
+    the walk but barely the tilt about it (a least-variance SVD fit even flips 90 degrees there).
+    When the feet stay flat in one place eq. 1 is zero for any plane through 20 coplanar sole
+    points, pivoted about one sole's line too, so this fit also decides the tilt there."""
+    n_prior = n_prior / np.linalg.norm(n_prior)
+    e1, e2 = _tangent_basis(n_prior)
+    n = n_prior
     for i in range(iterations):
         band = max(keep_m, 0.2 * 0.6 ** i)
         dist = centres @ n - radii  # (T, P) heights up to the offset
-        low = dist.min(1)
-        d = -np.percentile(low, 20)
-        near = dist + d < band
-        # each frame's contribution: its lowest points near the plane, lowered to the surface
-        pts = (centres - radii[None, :, None] * n)[near]
+        d = -np.percentile(dist.min(1), 20)
+        kk = min(k, dist.shape[1])
+        idx = np.argpartition(dist, kk - 1, axis=1)[:, :kk]
+        low = np.take_along_axis(dist, idx, 1)
+        near = low + d < band
+        surf = np.take_along_axis(centres, idx[..., None], 1) - radii[idx][..., None] * n
+        pts = surf[near]  # the surface points under the current normal
         if pts.shape[0] < 3:
             break
-        c = pts.mean(0)
-        _, sv, vt = np.linalg.svd(pts - c, full_matrices=False)
-        if sv.shape[0] < 3 or sv[1] < 1e-3 * np.sqrt(pts.shape[0]):
-            break  # the low points lie on a line: the tilt about it is unseen, keep the normal
-        n_new = vt[2] * np.sign(vt[2] @ n)
+        rel = pts - pts.mean(0)
+        X = np.stack([rel @ e1, rel @ e2], -1)
+        A = X.T @ X + pts.shape[0] * spread_prior_m ** 2 * np.eye(2)
+        a, b = np.linalg.solve(A, X.T @ (rel @ n_prior))
+        n_new = n_prior - a * e1 - b * e2
+        n_new /= np.linalg.norm(n_new)
         settled = band <= keep_m and np.degrees(np.arccos(np.clip(n_new @ n, -1, 1))) < 1e-4
         n = n_new
         if settled:
@@ -97,6 +106,21 @@ def _robust_initial_plane(centres, radii, n0, iterations: int = 20, keep_m: floa
     return n, d
 
 
+def body_up(shape: body.BodyShape, qpos) -> np.ndarray:
+    """(3,) mean direction from the pelvis to the neck over the clip, in the poses' frame.
+
+    People stand, walk and run upright on average; the forward lean of a walk lies along the
+    direction of travel, which the contact points determine anyway, while the sideways sway that
+    the points of a straight walk cannot see averages out."""
+    q = _check_qpos(qpos)
+    T = q.shape[0]
+    body_pos, _, _ = body.forward_kinematics(shape, q[:, :3], q[:, 3:7], q[:, 7:].reshape(T, -1, 4))
+    trunk = body_pos[:, skeleton.BODIES.index("neck")] - body_pos[:, 0]
+    trunk /= np.maximum(np.linalg.norm(trunk, axis=-1, keepdims=True), 1e-12)
+    up = trunk.mean(0)
+    return up / max(np.linalg.norm(up), 1e-12)
+
+
 def _tangent_basis(n):
     a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     e1 = np.cross(n, a)
@@ -104,11 +128,16 @@ def _tangent_basis(n):
     return e1, np.cross(n, e1)
 
 
-def fit_plane(centres, radii, k: int = 20, clip_m: float = 0.20, up_hint=(0.0, -1.0, 0.0)):
+def fit_plane(centres, radii, k: int = 20, clip_m: float = 0.20, up_prior=(0.0, -1.0, 0.0),
+              tilt_prior: float = 1.0):
     """Minimise eq. 1 over planes. Returns the unit normal (3,) and offset d (m) in the frame of
-    the centres. The normal is parameterised as normalize(n_init + a e1 + b e2) (two tilts)."""
-    n_init, d_init = _robust_initial_plane(centres, radii, np.asarray(up_hint, np.float64))
+    the centres. The normal is normalize(n_init + a e1 + b e2) (two tilts) with n_init from
+    `_robust_initial_plane`; tilt_prior * T * (a^2 + b^2) (m^2 per rad^2 and frame) is added to
+    the cost so tilts that the contact points leave free stay where the robust fit put them
+    instead of following the capsule feet's mismatch with the real feet."""
+    n_init, d_init = _robust_initial_plane(centres, radii, np.asarray(up_prior, np.float64), k)
     e1, e2 = _tangent_basis(n_init)
+    w_tilt = tilt_prior * centres.shape[0]
 
     def unpack(x):
         v = n_init + x[0] * e1 + x[1] * e2
@@ -118,9 +147,9 @@ def fit_plane(centres, radii, k: int = 20, clip_m: float = 0.20, up_hint=(0.0, -
     def f(x):
         n, v, nv = unpack(x)
         cost, g_n, g_d = plane_cost(n, x[2], centres, radii, k, clip_m)
-        dn_dv = (np.eye(3) - np.outer(n, n)) / nv
-        g_v = dn_dv @ g_n
-        return cost, np.array([g_v @ e1, g_v @ e2, g_d])
+        g_v = (np.eye(3) - np.outer(n, n)) / nv @ g_n
+        cost += w_tilt * (x[0] ** 2 + x[1] ** 2)
+        return cost, np.array([g_v @ e1 + 2 * w_tilt * x[0], g_v @ e2 + 2 * w_tilt * x[1], g_d])
 
     res = minimize(f, np.array([0.0, 0.0, d_init]), jac=True, method="L-BFGS-B",
                    options=dict(maxiter=200, gtol=1e-12, ftol=1e-15))
@@ -171,8 +200,13 @@ def estimate_ground(shape: body.BodyShape, qpos_cam, k: int = 20, clip_m: float 
     if k < 1 or not clip_m > 0:
         raise InputError(None, f"k must be >= 1 and clip_m > 0, found k={k}, clip_m={clip_m}.",
                          "use the defaults k=20, clip_m=0.20.", "k")
+    hint = hint / np.linalg.norm(hint)
+    up = body_up(shape, q)
+    # the body's mean up beats the camera's: cameras are often pitched 10-30 degrees; a body
+    # lying or crawling (far from the hint) says nothing about up, so the hint stays then
+    prior = up if up @ hint > np.cos(np.radians(45.0)) else hint
     centres, radii = surface_points(shape, q)
-    n, d = fit_plane(centres, radii, k, clip_m, hint)
+    n, d = fit_plane(centres, radii, k, clip_m, prior)
     return world_from_plane(n, d, q[0, :3])
 
 
