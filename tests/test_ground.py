@@ -1,6 +1,8 @@
 """Ground plane (eq. 1): a body walking on a known floor, seen by a known tilted camera."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -12,10 +14,11 @@ from diffphy_core.ground import estimate_ground, plane_cost, qpos_to_camera, qpo
 J = {n: i for i, n in enumerate(skeleton.JOINTS)}
 
 
-def _walk_world(shape, T=90, fps=30.0, jump=None):
+def _walk_world(shape, T=90, fps=30.0, jump=None, foot_roll_rad=None):
     """A walk in the world (z up) whose lowest capsule point touches z = 0 in every frame, except
     frames in `jump` (a boolean mask) which are lifted 0.3 m. Feet kept level (ankle undoes the
-    hip and knee pitch), as a flat-footed stance is."""
+    hip and knee pitch), as a flat-footed stance is, unless foot_roll_rad (T, 2) rolls them
+    sideways (an estimate's feet never lie quite flat)."""
     t = np.arange(T) / fps
     ph = 2 * np.pi * t
     rv = np.zeros((T, 16, 3))
@@ -24,6 +27,8 @@ def _walk_world(shape, T=90, fps=30.0, jump=None):
     for s in "lr":
         rv[:, J[f"{s}_ankle"], 1] = -(rv[:, J[f"{s}_hip"], 1] + rv[:, J[f"{s}_knee"], 1])
     rv[:, J["l_shoulder"], 1], rv[:, J["r_shoulder"], 1] = 0.3 * np.sin(ph), -0.3 * np.sin(ph)
+    if foot_roll_rad is not None:
+        rv[:, J["l_ankle"], 0], rv[:, J["r_ankle"], 0] = foot_roll_rad[:, 0], foot_roll_rad[:, 1]
     root_q = quat.exp(np.stack([0 * t, 0 * t, 0.3 + 0 * t], -1))
     root_p = np.stack([1.2 * t - 1.0, 0.3 * t, np.full(T, 0.9)], -1)
     jq = quat.exp(rv)
@@ -159,3 +164,42 @@ def test_bad_input_is_reported():
     q[1, 0] = np.nan
     with pytest.raises(InputError, match="NaN"):
         estimate_ground(shape, q)
+
+
+def test_straight_walk_across_the_view():
+    """Contact points of a straight walk form a narrow strip: the tilt about it must come out right
+    (a least-variance fit flips the plane by 90 degrees here)."""
+    shape = body.make_body(1.75)
+    T = 90
+    roll = np.radians(3.0) * np.random.default_rng(5).standard_normal((T, 2))
+    qw = _walk_world(shape, T, foot_roll_rad=roll)
+    # walk along world y (across the image of a camera looking along +x), no drift sideways
+    yaw = np.pi / 2
+    qw[:, 3:7] = quat.exp(np.array([0.0, 0.0, yaw]))
+    t = np.arange(T) / 30.0
+    qw[:, 0] = 0.0
+    qw[:, 1] = 1.2 * t - 1.6
+    R_cw, C = _camera(pitch_deg=20.0, roll_deg=5.0, centre=(-4.5, 0.0, 1.5))
+    W = estimate_ground(shape, _to_camera(qw, R_cw, C))
+    assert _angle_deg(W[2, :3], R_cw @ np.array([0.0, 0.0, 1.0])) < 1.0
+    assert abs(W[2, 3] - 1.5) < 0.03
+
+
+@pytest.mark.shared
+def test_shared_mocap_walk_ground():
+    """Clean Bandai walk seen by the BVH importer's virtual camera: the plane from the retargeted
+    capsule body is within a few degrees and centimetres (capsule feet are not the mocap's feet)."""
+    DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+    path = DATA / "mocap" / "bandai1_walk_normal_001.bvh"
+    if not path.is_file():
+        pytest.skip(f"shared mocap not found at {path}")
+    from diffphy_core.importers import bvh
+    from diffphy_core.retarget import solve_ik
+
+    lm_w, fps = bvh.bvh_landmarks_world(bvh.load_bvh(path))
+    est, W_true = bvh.mocap_to_estimates(lm_w[:120], fps)
+    shape = body.body_from_estimates(est)
+    lm3, _, w = est.landmarks()
+    W = estimate_ground(shape, solve_ik(shape, lm3, w))
+    assert _angle_deg(W[2, :3], W_true[2, :3]) < 2.0
+    assert abs(W[2, 3] - W_true[2, 3]) < 0.12
