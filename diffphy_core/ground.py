@@ -187,10 +187,13 @@ def estimate_ground(shape: body.BodyShape, qpos_cam, k: int = 20, clip_m: float 
     qpos_cam (T, 71): poses in the camera frame (OpenCV axes: y points down, so 'up' starts near
     up_hint_cam = -y). Minimises, over the plane (unit normal n, offset d), the sum over frames of
     the squared k smallest signed distances of the body's surface to the plane, each clipped at
-    clip_m (frames in the air don't pull the plane), by L-BFGS over two tilts and the offset from
-    a plane fitted through the lowest points. The result (see `world_from_plane`): world z up
-    along n with the ground at z = 0, world x the optical axis projected onto the ground, origin
-    under the first frame's pelvis.
+    clip_m (frames in the air don't pull the plane), by L-BFGS over two tilts and the offset.
+    It starts from a plane fitted through each frame's k lowest points whose tilt, where those
+    points leave it open (a straight walk, feet planted in one spot), stays at the body's mean
+    up direction (`body_up`; the hint instead when the body is more than 45 degrees from it), and
+    a weak tilt prior keeps eq. 1 from trading that tilt for the capsule feet's mismatch.
+    The result (see `world_from_plane`): world z up along n with the ground at z = 0, world x the
+    optical axis projected onto the ground, origin under the first frame's pelvis.
     """
     q = _check_qpos(qpos_cam, "qpos_cam")
     hint = np.asarray(up_hint_cam, np.float64)
