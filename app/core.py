@@ -72,6 +72,13 @@ def body_poses(shape, qpos_frame):
     return np.asarray(pos), np.asarray(rot)
 
 
+def landmarks_of(shape, qpos) -> np.ndarray:
+    """(T, 22, 3) world landmarks (m) of (T, 71) poses."""
+    q = np.asarray(qpos, np.float64)
+    _, _, lm = body_mod.forward_kinematics(shape, q[:, :3], q[:, 3:7], q[:, 7:].reshape(-1, 16, 4))
+    return np.asarray(lm)
+
+
 def project_world(world_from_camera, intrinsics, points_world):
     """(..., 2) pixels of world points (m) seen by the clip's camera."""
     cam = camera.transform_points(camera.invert_transform(np.asarray(world_from_camera)), np.asarray(points_world))

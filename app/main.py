@@ -35,7 +35,13 @@ def open_session(args) -> Session:
     if args.estimates is not None:
         folder = args.project or Path("runs") / "studio" / args.estimates.stem
         if (folder / SESSION_FILE).exists():
-            raise InputError(folder, "already holds a project.",
+            import filecmp
+
+            s = Session.open(folder)
+            if s.estimates_path is not None and s.estimates_path.exists() and args.estimates.exists() \
+                    and filecmp.cmp(s.estimates_path, args.estimates, shallow=False):
+                return s  # the same clip again: carry on with its edits
+            raise InputError(folder, "already holds a project made from other estimates.",
                              "reopen it with --project alone, or pass another --project folder.")
         from diffphy_core import estimates, video
 

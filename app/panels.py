@@ -116,7 +116,8 @@ def build(server: viser.ViserServer, n_frames: int, fps: float, image: np.ndarra
         rinfo = g.add_markdown("Not run yet.")
         loss = g.add_uplot(data=(np.zeros(1), np.zeros(1)),
                            series=(uplot.Series(label="iteration"), uplot.Series(label="best loss", stroke="orange", width=2)),
-                           title="Loss per iteration", aspect=1.6)
+                           title="Best loss per iteration (each window restarts)", aspect=1.6,
+                           scales={"x": {"time": False}})
         adv = {}
         with g.add_folder("Advanced", expand_by_default=False):
             d = optimize.Settings()
@@ -128,7 +129,7 @@ def build(server: viser.ViserServer, n_frames: int, fps: float, image: np.ndarra
             data=(np.arange(max(n_frames, 2), dtype=float),) + (np.zeros(max(n_frames, 2)),) * 3,
             series=(uplot.Series(label="frame"), uplot.Series(label="2D error px", stroke="orange"),
                     uplot.Series(label="foot skate", stroke="red"), uplot.Series(label="bad", stroke="gray")),
-            title="Per frame", aspect=1.6)
+            title="Per frame", aspect=1.6, scales={"x": {"time": False}})
         ex = {}
         with g.add_folder("Export"):
             for fmt in exporters:

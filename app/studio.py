@@ -324,8 +324,7 @@ class Studio:
             tr = self.tracks
             if qpos.shape != tr.kin_qpos.shape:
                 return
-            _, _, lm = core.body_mod.forward_kinematics(tr.body, qpos[:, :3], qpos[:, 3:7], qpos[:, 7:].reshape(-1, 16, 4))
-            self.tracks = core.with_physics(tr, qpos, np.asarray(lm))
+            self.tracks = core.with_physics(tr, qpos, core.landmarks_of(tr.body, qpos))
             self.ui.frame_dirty = True
 
     def _on_done(self, result, error) -> None:

@@ -140,3 +140,34 @@ def test_video_without_estimates_is_refused(tmp_path):
     with pytest.raises(InputError, match="needs its kinematic estimates"):
         main.open_session(args)
     assert main.main(["--video", str(tmp_path / "v.mp4")]) == 2
+
+
+def test_rebase_moves_poses_and_landmarks_alike():
+    """Changing the ground moves the root rigidly: forward kinematics of the moved poses must
+    land on the rigidly moved landmarks (two independent paths)."""
+    from scipy.spatial.transform import Rotation
+
+    from app import core
+    from app.state import Tracks
+    from diffphy_core import quat
+
+    rng = np.random.default_rng(0)
+    shape = body.make_body(1.7, 65.0)
+    T = 5
+    q = np.zeros((T, 71))
+    q[:, :3] = rng.normal(size=(T, 3))
+    q[:, 3:7] = quat.normalize(rng.normal(size=(T, 4)))
+    q[:, 7:] = quat.normalize(rng.normal(size=(T, 16, 4))).reshape(T, 64)
+    lm = core.landmarks_of(shape, q)
+    A = np.eye(4)
+    A[:3, :3] = Rotation.from_rotvec([0.3, -0.2, 1.0]).as_matrix()
+    A[:3, 3] = [0.5, -1.0, 2.0]
+    B = np.eye(4)
+    B[:3, :3] = Rotation.from_rotvec([-0.4, 0.1, 0.2]).as_matrix()
+    B[:3, 3] = [0.0, 0.3, 1.4]
+    tr = Tracks(est=None, body=shape, world_from_camera=A, estimated_world_from_camera=A, kin_qpos=q, kin_landmarks=lm)
+    moved = core.rebase(tr, B)
+    np.testing.assert_allclose(core.landmarks_of(shape, moved.kin_qpos), moved.kin_landmarks, atol=1e-9)
+    # and the landmarks moved by B A^-1, computed here with scipy
+    D = B @ np.linalg.inv(A)
+    np.testing.assert_allclose(moved.kin_landmarks, lm @ D[:3, :3].T + D[:3, 3], atol=1e-9)

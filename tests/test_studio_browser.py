@@ -173,8 +173,17 @@ def test_mark_a_frame_bad(studio, page):
     _tab(page, "Edit")
     page.get_by_role("button", name="Mark frame bad (B)").click()
     _wait(lambda: st.ui.frame in st.session.edits.bad_frames, 10, "the frame to be marked bad")
-    assert page.get_by_text(f"Bad frames: {st.ui.frame}").first.is_visible() or True
-    _wait(lambda: page.get_by_text("BAD").count() >= 0, 1, "")
+    _wait(lambda: page.get_by_text("Bad frames:").first.is_visible(), 5, "the bad-frame list")
+    # the keyboard shortcut B marks the current frame too
+    st.panels.frame.value = 3
+    _wait(lambda: st.ui.frame == 3, 5, "frame 3")
+    page.mouse.click(300, 600)  # focus the 3D view, not a text field
+    page.keyboard.press("b")
+    _wait(lambda: 3 in st.session.edits.bad_frames, 10, "the B key to mark frame 3")
+    st.session.undo()
+    assert 3 not in st.session.edits.bad_frames
+    st.panels.frame.value = 8
+    _wait(lambda: st.ui.frame == 8, 5, "frame 8")
     # the edit is autosaved and undoable
     from diffphy_core.session import Session
 
