@@ -39,7 +39,7 @@ class SceneView:
     def set_body(self, shape) -> None:
         """(Re)build both capsule bodies for a BodyShape (after height/mass edits)."""
         for k in self._bodies:
-            for h in self._bodies[k]:
+            for _, h in self._bodies[k]:
                 h.remove()
             self._bodies[k] = []
         for key, rgb in (("kin", KIN_RGB), ("phys", PHYS_RGB)):
@@ -53,7 +53,7 @@ class SceneView:
         fov_y = 2.0 * np.arctan2(h / 2.0, float(intrinsics[1]))
         wxyz = quat.from_matrix(T[:3, :3])
         if self.frustum is None:
-            self.frustum = self.scene.add_camera_frustum("/camera", fov=fov_y, aspect=w / h, scale=0.7,
+            self.frustum = self.scene.add_camera_frustum("/camera", fov=fov_y, aspect=w / h, scale=0.45,
                                                          wxyz=wxyz, position=T[:3, 3], color=(30, 30, 30))
         else:
             self.frustum.wxyz, self.frustum.position = wxyz, T[:3, 3]
@@ -131,6 +131,14 @@ class SceneView:
             h.position = pos[bi]
             h.wxyz = rot[bi]
             h.visible = visible
+
+    def mesh_extent_z(self, key: str, body_index: int) -> float:
+        """Height (m) of one body's mesh as last sent (for tests: the mesh follows the shape)."""
+        for bi, h in self._bodies[key]:
+            if bi == body_index:
+                v = np.asarray(h.vertices)
+                return float(v[:, 2].max() - v[:, 2].min())
+        raise KeyError(body_index)
 
     def body_pose_of(self, key: str, body_index: int = 0) -> np.ndarray:
         """Position the server last sent for one body (for tests and the status line)."""

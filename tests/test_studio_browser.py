@@ -191,6 +191,33 @@ def test_mark_a_frame_bad(studio, page):
     _shot(page, "04_bad_frame")
 
 
+def _z_extent(shape, body_index: int) -> float:
+    """Vertical extent (m) of a body's capsules at rest, from the shape's numbers."""
+    sel = shape.capsule_body == body_index
+    ft, r = shape.capsule_fromto_m[sel], shape.capsule_radius_m[sel]
+    return float(np.max(np.maximum(ft[:, 2], ft[:, 5]) + r) - np.min(np.minimum(ft[:, 2], ft[:, 5]) - r))
+
+
+def test_height_field_reshapes_the_body(studio, page):
+    st, _ = studio
+    neck = 4  # head + neck: scaled by the height (the long bones follow the measured estimates)
+    before = _z_extent(st.tracks.body, neck)
+    _tab(page, "Edit")
+    field = page.get_by_label("Height (m)")
+    field.fill("1.5")
+    field.press("Enter")
+    _wait(lambda: abs(st.tracks.body.height_m - 1.5) < 1e-9, 10, "the body to take the new height")
+    assert abs(st.session.edits.height_m - 1.5) < 1e-9
+    want = _z_extent(st.tracks.body, neck)
+    assert want < before - 0.02
+    # the capsule meshes sent to the browser are rebuilt from the new shape
+    _wait(lambda: abs(st.view.mesh_extent_z("kin", neck) - want) < 2e-3, 10, "the rebuilt meshes")
+    time.sleep(0.5)
+    _shot(page, "04b_height_1.5")
+    st.session.undo()
+    _wait(lambda: abs(st.tracks.body.height_m - 1.75) < 1e-9, 10, "undo of the height")
+
+
 def test_add_and_drag_a_box(studio, page):
     st, _ = studio
     _tab(page, "Edit")
@@ -252,8 +279,8 @@ def test_short_reconstruction_streams_progress(studio, page):
     _tab(page, "Reconstruct")
     page.get_by_role("button", name="Reconstruct").first.click()
     _wait(lambda: st.ui.run.running, 10, "the run to start")
-    # a second run while one runs is refused with a notification
-    page.get_by_role("button", name="Reconstruct").first.click(force=True)
+    # a second run cannot start while one runs (the worker refuses it too: test_studio_app)
+    _wait(lambda: page.get_by_role("button", name="Reconstruct").first.is_disabled(), 10, "the button to disable")
     seen = []
     t0 = time.time()
     while st.ui.run.running and time.time() - t0 < 600:
