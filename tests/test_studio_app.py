@@ -17,6 +17,50 @@ from app.state import RunStatus
 from diffphy_core import body
 from diffphy_core.errors import InputError
 
+N_FRAMES = 12
+
+
+def make_clip(folder: Path, T: int = N_FRAMES, fps: float = 30.0) -> Path:
+    """A person walking slowly and swinging the arms, seen from 3.5 m: estimates.npz + video.mp4.
+
+    The keypoints are exact projections of the body's landmarks (diffphy22 convention), so the
+    kinematic track is clean and the ground easy to find.
+    """
+    import cv2
+
+    from diffphy_core import body, camera, estimates, quat, skeleton
+
+    folder.mkdir(parents=True, exist_ok=True)
+    shape = body.make_body(1.75, 70.0)
+    t = np.arange(T) / fps
+    jq = np.tile(quat.identity((16,)), (T, 1, 1))
+    ang = 0.5 * np.sin(2 * np.pi * t / (T / fps))
+    for j, s in (("l_shoulder", 1.0), ("r_shoulder", -1.0)):
+        jq[:, skeleton.JOINTS.index(j)] = quat.exp(np.stack([s * ang, 0 * ang, 0 * ang], -1))
+    root = np.stack([0.2 * t, 0 * t, np.full(T, shape.standing_root_height_m)], -1)
+    _, _, lm = body.forward_kinematics(shape, root, np.tile(quat.identity(), (T, 1)), jq)
+    R = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])  # rows: camera axes in the world
+    cam_from_world = np.eye(4)
+    cam_from_world[:3, :3] = R
+    cam_from_world[:3, 3] = -R @ np.array([3.5, 0.0, 1.0])
+    lm_cam = camera.transform_points(cam_from_world, lm)
+    W, H = 320, 240
+    K = camera.default_intrinsics(W, H)
+    px = camera.project(lm_cam, K)
+    est = estimates.KinematicEstimates(fps=fps, image_size=(W, H), intrinsics=K, convention="diffphy22",
+                                       keypoints_2d=px, confidence_2d=np.full((T, 22), 0.9), joints_3d=lm_cam,
+                                       subject_height_m=1.75)
+    estimates.save(est, folder / "estimates.npz")
+    vw = cv2.VideoWriter(str(folder / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), fps, (W, H))
+    for i in range(T):
+        img = np.full((H, W, 3), 200, np.uint8)
+        cv2.putText(img, f"frame {i}", (5, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1)
+        vw.write(img)
+    vw.release()
+    return folder
+
+
+
 
 @pytest.fixture
 def token_server():
@@ -171,3 +215,61 @@ def test_rebase_moves_poses_and_landmarks_alike():
     # and the landmarks moved by B A^-1, computed here with scipy
     D = B @ np.linalg.inv(A)
     np.testing.assert_allclose(moved.kin_landmarks, lm @ D[:3, :3].T + D[:3, 3], atol=1e-9)
+
+
+@pytest.fixture
+def studio_no_browser(tmp_path):
+    """A Studio on a real viser server, driven from Python (no browser)."""
+    import viser
+
+    from diffphy_core.session import Session
+
+    clip = make_clip(tmp_path / "clip")
+    session = Session.create(tmp_path / "proj", estimates_path=clip / "estimates.npz", video_path=clip / "video.mp4")
+    server = viser.ViserServer(host="127.0.0.1", port=8493, verbose=False)
+    st = studio.Studio(server, session, max_upload_bytes=1_000_000)
+    st.tick()
+    yield st, clip
+    server.stop()
+
+
+def test_ground_edits_move_the_tracks(studio_no_browser):
+    from diffphy_core import metrics
+
+    st, _ = studio_no_browser
+    # the clip's person stands on the ground: the estimated ground puts the feet near z = 0
+    feet = metrics.foot_points(st.tracks.body, st.tracks.kin_qpos)
+    assert abs(np.nanmin(feet[..., 2])) < 0.05
+    lm0 = st.tracks.kin_landmarks.copy()
+    T = st.tracks.world_from_camera.copy()
+    T[2, 3] += 0.25  # raise the camera 25 cm above the ground: the person rises with it
+    st.session.set_ground(T)
+    np.testing.assert_allclose(st.tracks.kin_landmarks - lm0, np.broadcast_to([0, 0, 0.25], lm0.shape), atol=1e-9)
+    assert st.panels.ground_pos.value[2] == pytest.approx(T[2, 3], abs=1e-4)
+    st.session.undo()
+    np.testing.assert_allclose(st.tracks.kin_landmarks, lm0, atol=1e-9)
+    st.tick()
+
+
+def test_uploads_replace_or_keep_the_clip(studio_no_browser, tmp_path):
+    from viser import UploadedFile
+
+    from diffphy_core import estimates
+
+    st, clip = studio_no_browser
+    # a video with another frame count is refused and nothing changes
+    short = make_clip(tmp_path / "short", T=5)
+    with pytest.raises(InputError, match="has 5 frames"):
+        st._upload(None, UploadedFile("short.mp4", (short / "video.mp4").read_bytes()), "video")
+    assert st.session.video_name == "inputs/video.mp4" and st.tracks.n_frames == N_FRAMES
+    # too big for the limit
+    with pytest.raises(InputError, match="upload limit"):
+        st._upload(None, UploadedFile("big.npz", b"x" * 1_000_001), "estimates")
+    # new estimates of the same clip (with a marked bad frame) replace the old ones
+    est = estimates.load(clip / "estimates.npz")
+    est.subject_height_m = 1.6
+    estimates.save(est, tmp_path / "new est.npz")
+    st._upload(None, UploadedFile("../new est.npz", (tmp_path / "new est.npz").read_bytes()), "estimates")
+    assert st.session.estimates_name == "inputs/new_est.npz"
+    assert st.tracks.body.height_m == pytest.approx(1.6) and st.tracks.n_frames == N_FRAMES
+    st.tick()

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_studio_app import make_clip  # pytest puts tests/ on sys.path (no package, no conftest)
 
 pytestmark = pytest.mark.browser
 
@@ -21,46 +22,6 @@ ARTIFACTS = Path(__file__).resolve().parent / "artifacts" / "studio"
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 N_FRAMES = 12
-
-
-def make_clip(folder: Path, T: int = N_FRAMES, fps: float = 30.0) -> Path:
-    """A person walking slowly and swinging the arms, seen from 3.5 m: estimates.npz + video.mp4.
-
-    The keypoints are exact projections of the body's landmarks (diffphy22 convention), so the
-    kinematic track is clean and the ground easy to find.
-    """
-    import cv2
-
-    from diffphy_core import body, camera, estimates, quat, skeleton
-
-    folder.mkdir(parents=True, exist_ok=True)
-    shape = body.make_body(1.75, 70.0)
-    t = np.arange(T) / fps
-    jq = np.tile(quat.identity((16,)), (T, 1, 1))
-    ang = 0.5 * np.sin(2 * np.pi * t / (T / fps))
-    for j, s in (("l_shoulder", 1.0), ("r_shoulder", -1.0)):
-        jq[:, skeleton.JOINTS.index(j)] = quat.exp(np.stack([s * ang, 0 * ang, 0 * ang], -1))
-    root = np.stack([0.2 * t, 0 * t, np.full(T, shape.standing_root_height_m)], -1)
-    _, _, lm = body.forward_kinematics(shape, root, np.tile(quat.identity(), (T, 1)), jq)
-    R = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])  # rows: camera axes in the world
-    cam_from_world = np.eye(4)
-    cam_from_world[:3, :3] = R
-    cam_from_world[:3, 3] = -R @ np.array([3.5, 0.0, 1.0])
-    lm_cam = camera.transform_points(cam_from_world, lm)
-    W, H = 320, 240
-    K = camera.default_intrinsics(W, H)
-    px = camera.project(lm_cam, K)
-    est = estimates.KinematicEstimates(fps=fps, image_size=(W, H), intrinsics=K, convention="diffphy22",
-                                       keypoints_2d=px, confidence_2d=np.full((T, 22), 0.9), joints_3d=lm_cam,
-                                       subject_height_m=1.75)
-    estimates.save(est, folder / "estimates.npz")
-    vw = cv2.VideoWriter(str(folder / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), fps, (W, H))
-    for i in range(T):
-        img = np.full((H, W, 3), 200, np.uint8)
-        cv2.putText(img, f"frame {i}", (5, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1)
-        vw.write(img)
-    vw.release()
-    return folder
 
 
 @pytest.fixture(scope="module")
