@@ -199,8 +199,8 @@ def test_add_and_drag_a_box(studio, page):
     page.mouse.move(px[0] - 3, px[1])
     page.mouse.move(*px, steps=3)
     page.mouse.down()
-    for k in range(1, 11):
-        page.mouse.move(px[0] + 8 * k, px[1], steps=2)
+    for k in range(1, 5):  # each move re-renders (about 1 s with software WebGL): keep them few
+        page.mouse.move(px[0] + 20 * k, px[1])
     page.mouse.up()
     _wait(lambda: not np.allclose(st.session.edits.boxes[0].center_m, start), 10, "the drag to move the box")
     moved = np.asarray(st.session.edits.boxes[0].center_m) - start
