@@ -14,20 +14,12 @@ import threading
 import time
 from pathlib import Path
 
+from diffphy_core.commands.studio import add_arguments
 from diffphy_core.errors import DiffPhyError, InputError
 from diffphy_core.session import SESSION_FILE, Session
 
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--video", type=Path, help="video of the clip (optional: keypoints show on grey without it)")
-    p.add_argument("--estimates", type=Path, help="kinematic estimates .npz (README 'Formats')")
-    p.add_argument("--project", type=Path, help="project folder (created from --video/--estimates, or reopened)")
-    p.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1: this machine only)")
-    p.add_argument("--port", type=int, default=8080, help="port (the next free one is used if taken)")
-    p.add_argument("--token", default=None, help="access token required from browsers (open URL?token=T once)")
-    p.add_argument("--max-upload-mb", type=float, default=500.0, help="largest accepted upload, MB (default 500)")
+__all__ = ["add_arguments", "open_session", "start", "loop", "run", "main"]
 
 
 def open_session(args) -> Session:

@@ -264,6 +264,10 @@ def test_download_arrives_and_parses(studio, page):
     if st.tracks.result is None:
         pytest.skip("needs the reconstruction of the previous test")
     _tab(page, "Results")
+    # the metrics table of the run (kinematics vs physics rows)
+    _wait(lambda: "physics" in st.panels.metrics.content and "kinematics" in st.panels.metrics.content, 10,
+          "the metrics table")
+    assert page.get_by_text("physics").first.is_visible()
     with page.expect_download(timeout=60_000) as dl:
         page.get_by_role("button", name="Download NPZ").click()
     path = ARTIFACTS / dl.value.suggested_filename

@@ -1,10 +1,22 @@
-"""`diffphy studio`: the same as `diffphy-studio` (the web app lives in the `app` package)."""
+"""`diffphy studio`: the same as `diffphy-studio`. The arguments live here so `diffphy --help`
+needs no import of the web app; `run` starts it (the `app` package, which uses viser)."""
 from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--video", type=Path, help="video of the clip (optional: keypoints show on grey without it)")
+    p.add_argument("--estimates", type=Path, help="kinematic estimates .npz (README 'Formats')")
+    p.add_argument("--project", type=Path, help="project folder (created from --video/--estimates, or reopened)")
+    p.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1: this machine only)")
+    p.add_argument("--port", type=int, default=8080, help="port (the next free one is used if taken)")
+    p.add_argument("--token", default=None, help="access token required from browsers (open URL?token=T once)")
+    p.add_argument("--max-upload-mb", type=float, default=500.0, help="largest accepted upload, MB (default 500)")
 
 
 def register(sub) -> None:
-    from app.main import add_arguments
-
     p = sub.add_parser("studio", help="open the studio web app (Viser) on a clip or a project")
     add_arguments(p)
     p.set_defaults(func=run)
