@@ -46,6 +46,7 @@ class Settings:
     basin_stepsize_rad: float = 0.05  # std of the basin-hopping perturbation of the PD targets
     basin_temperature: float = 0.05  # Metropolis temperature, relative to the current loss
     solver_iterations: int = 4
+    mode: str = "auto"  # "sequential" (windows in order), "parallel" (all windows batched), "auto": parallel on a GPU
 
     def weights(self) -> LossWeights:
         return LossWeights(self.w_root, self.w_joint, self.w_image, self.w_limit)

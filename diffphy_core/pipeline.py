@@ -11,7 +11,7 @@ from typing import Callable
 import numpy as np
 
 from . import body as body_mod
-from . import retarget
+from . import quat, retarget
 from .errors import InputError, NumericalError
 from .estimates import KinematicEstimates
 from .optimize import Progress, Settings, optimize
@@ -47,6 +47,49 @@ def lowest_surface_z(shape: body_mod.BodyShape, qpos: np.ndarray) -> np.ndarray:
     return (ends[..., 2] - shape.capsule_radius_m[None, :, None]).min(axis=(1, 2))
 
 
+def _frame_distance(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
+    """Mean rotation angle (rad) between the 17 rotations (root + joints) of two pose arrays (..., 71)."""
+    ra = qa[..., 3:].reshape(qa.shape[:-1] + (17, 4))
+    rb = qb[..., 3:].reshape(qb.shape[:-1] + (17, 4))
+    return quat.geodesic(ra, rb).mean(-1)
+
+
+def clean_kinematics(qpos: np.ndarray, jump_rad: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
+    """Replace single-frame pose outliers by interpolating their neighbours.
+
+    Estimators swap left and right limbs or flip the body for a frame; IK then turns the pelvis by
+    up to 180 degrees and back, which no physical body can follow. A frame is an outlier when it is
+    far (mean rotation > jump_rad) from both neighbours while they are close to each other.
+    Returns (cleaned qpos (T, 71), outlier mask (T,)).
+    """
+    q = qpos.copy()
+    T = q.shape[0]
+    bad = np.zeros(T, bool)
+    if T >= 3:
+        d_prev = _frame_distance(q[1:-1], q[:-2])
+        d_next = _frame_distance(q[1:-1], q[2:])
+        d_skip = _frame_distance(q[:-2], q[2:])
+        bad[1:-1] = (d_prev > jump_rad) & (d_next > jump_rad) & (d_skip < 0.5 * np.minimum(d_prev, d_next))
+    good = np.flatnonzero(~bad)
+    for t in np.flatnonzero(bad):
+        a, b = good[good < t].max(), good[good > t].min()
+        w = (t - a) / (b - a)
+        q[t, :3] = (1 - w) * q[a, :3] + w * q[b, :3]
+        ra, rb = q[a, 3:].reshape(17, 4), q[b, 3:].reshape(17, 4)
+        rb = rb * np.where(np.sum(ra * rb, -1, keepdims=True) < 0, -1.0, 1.0)
+        q[t, 3:] = quat.normalize(quat.mul(ra, quat.exp(w * quat.log(quat.mul(quat.conj(ra), rb))))).reshape(-1)
+    return q, bad
+
+
+def smoothed_qvel(qpos: np.ndarray, fps: float, sigma_frames: float = 1.5) -> np.ndarray:
+    """Finite-difference velocities (T, 54), low-passed over time: the initial state's velocity
+    should not inherit the estimator's per-frame jitter (12 mm at 30 fps is 0.4 m/s of noise)."""
+    from scipy.ndimage import gaussian_filter1d
+
+    v = retarget.finite_difference_qvel(qpos, 1.0 / fps)
+    return gaussian_filter1d(v, sigma_frames, axis=0, mode="nearest") if qpos.shape[0] > 2 else v
+
+
 def prepare(est: KinematicEstimates, scene: Scene | None = None, body: body_mod.BodyShape | None = None,
             bad_frames: np.ndarray | None = None) -> Setup:
     """Personalise the body, retarget the 3D estimate, estimate the ground (unless a scene is given)
@@ -60,14 +103,15 @@ def prepare(est: KinematicEstimates, scene: Scene | None = None, body: body_mod.
     if scene is None:
         scene = Scene(world_from_camera=ground.estimate_ground(shape, qpos_cam))
     qpos = ground.qpos_to_world(qpos_cam, scene.world_from_camera)
+    qpos, outliers = clean_kinematics(qpos)
     if not np.all(np.isfinite(qpos)):
         raise NumericalError("retargeting produced non-finite poses; check the 3D joints of the estimates")
     _, _, lm_w = body_mod.forward_kinematics(shape, qpos[:, :3], qpos[:, 3:7], qpos[:, 7:].reshape(-1, 16, 4))
-    qvel = retarget.finite_difference_qvel(qpos, 1.0 / est.fps)
-    bad = est.bad_mask() if bad_frames is None else (np.asarray(bad_frames, bool) | est.bad_mask())
-    if bad.shape != (est.n_frames,):
-        raise InputError(None, f"bad-frame mask has shape {bad.shape}, expected ({est.n_frames},).",
+    qvel = smoothed_qvel(qpos, est.fps)
+    if bad_frames is not None and np.shape(bad_frames) != (est.n_frames,):
+        raise InputError(None, f"bad-frame mask has shape {np.shape(bad_frames)}, expected ({est.n_frames},).",
                          "mark frames of this clip only.", "bad_frames")
+    bad = est.bad_mask() | outliers if bad_frames is None else (np.asarray(bad_frames, bool) | est.bad_mask() | outliers)
     return Setup(fps=est.fps, body=shape, scene=scene, intrinsics=np.asarray(est.intrinsics, np.float64),
                  image_size=tuple(est.image_size), kin_qpos_frames=qpos, kin_qvel_frames=qvel,
                  kin_landmarks_world=lm_w, keypoints_2d=lm2, confidence=np.where(bad[:, None], 0.0, conf),
@@ -97,7 +141,19 @@ def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_
 
     setup = setup or prepare(est, scene, body, bad_frames)
     run_setup = _settle_initial_height(setup)
-    out = optimize(run_setup, settings, progress, cancel, objective)
+    mode = settings.mode
+    if mode == "auto":
+        import jax
+
+        mode = "parallel" if jax.default_backend() == "gpu" else "sequential"
+    if mode == "parallel":
+        from .parallel import optimize_parallel
+
+        out = optimize_parallel(run_setup, settings, progress, cancel)
+    elif mode == "sequential":
+        out = optimize(run_setup, settings, progress, cancel, objective)
+    else:
+        raise InputError(None, f"unknown optimisation mode {settings.mode!r}.", "use auto, sequential or parallel.", "mode")
     qpos_frames = out["qpos_frames"]
     if not np.all(np.isfinite(qpos_frames)):
         raise NumericalError("the simulation produced non-finite poses in every attempt; try a smaller sim step")

@@ -23,6 +23,9 @@ def register(sub) -> None:
     p.add_argument("--iterations", type=int, default=d.iterations, help="BFGS iterations per basin")
     p.add_argument("--sim-dt", type=float, default=d.sim_dt_s, help="simulation step, seconds")
     p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--mode", choices=("auto", "sequential", "parallel"), default=d.mode,
+                   help="windows in order (exactly continuous) or all at once (batched; default on a GPU)")
+    p.add_argument("--device", choices=("auto", "cpu", "gpu"), default="auto", help="JAX device (gpu needs the gpu extra)")
     p.add_argument("--seconds", type=float, help="only the first S seconds of the clip")
     p.add_argument("--height", type=float, help="subject height, metres (overrides the estimate)")
     p.add_argument("--mass", type=float, help="subject mass, kg (overrides the estimate)")
@@ -54,6 +57,17 @@ def run(args) -> int:
     from ..body import body_from_estimates
     from ..optimize import Settings
 
+    if args.device == "cpu":
+        import jax
+
+        jax.config.update("jax_platforms", "cpu")
+    elif args.device == "gpu":
+        import jax
+
+        if jax.default_backend() != "gpu":
+            from ..errors import DiffPhyError
+
+            raise DiffPhyError("no GPU visible to JAX; install the extra: pip install -e '.[gpu]'")
     n_video = None
     if args.video:
         from .. import video
@@ -68,7 +82,7 @@ def run(args) -> int:
         if args.seconds:
             ref = ref.slice(0, est.n_frames)
     settings = Settings(window_steps=args.window_steps, basin_steps=args.basin_steps, iterations=args.iterations,
-                        sim_dt_s=args.sim_dt, seed=args.seed)
+                        sim_dt_s=args.sim_dt, seed=args.seed, mode=args.mode)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()

@@ -1,0 +1,149 @@
+"""All windows of a clip optimised at once (the GPU path): one batched loss + gradient (vmap over
+windows) with a continuity penalty that ties each window's initial state to its predecessor's state
+at the join, one BFGS over all variables, basin hopping on the total. A final forward replay starts
+every window from its predecessor's simulated state, so the stitched motion is again one continuous
+simulation.
+
+On a CPU the sequential path (optimize.optimize) is as fast and exactly continuous; on a GPU the
+batch costs about as much as one window (DESIGN.md: latency-bound), so this is W times faster.
+"""
+from __future__ import annotations
+
+import math
+import time
+from typing import Callable
+
+import numpy as np
+
+from .errors import Cancelled
+from .optimize import Progress, Settings, WindowPlan, _window_args, cached_objective, plan_windows
+
+#: weights of the join penalty: positions (m^2) and rotations (rad^2), and velocities ((m/s)^2, (rad/s)^2)
+JOIN_POSE_WEIGHT = 1000.0
+JOIN_VEL_WEIGHT = 1.0
+
+
+class JointObjective:
+    def __init__(self, obj, plan: WindowPlan):
+        import jax
+        import jax.numpy as jnp
+
+        from . import quat
+
+        self.obj = obj
+        W = len(plan.starts)
+        self.W = W
+        offs = np.array([plan.starts[k + 1] - plan.starts[k] for k in range(W - 1)], int)
+        loss_fn = obj._loss_fn
+
+        def joint(X, base_q0, base_v0, free, kin_q, kp2d, conf, mask):
+            f, aux = jax.vmap(loss_fn)(X, base_q0, base_v0, free, kin_q, kp2d, conf, mask)
+            qf, vf = aux[0], aux[1]
+            total = jnp.sum(f)
+            if W > 1:
+                k = jnp.arange(W - 1)
+                q_end, v_end = qf[k, offs], vf[k, offs]
+                q_nxt, v_nxt = qf[1:, 0], vf[1:, 0]
+                dp = jnp.sum((q_end[:, :3] - q_nxt[:, :3]) ** 2)
+                qa = q_end[:, 3:].reshape(W - 1, 17, 4)
+                qb = q_nxt[:, 3:].reshape(W - 1, 17, 4)
+                dr = jnp.sum(quat.geodesic(qa, qb) ** 2)
+                dv = jnp.sum((v_end - v_nxt) ** 2)
+                total = total + JOIN_POSE_WEIGHT * (dp + dr) + JOIN_VEL_WEIGHT * dv
+            return total, (f, qf, vf)
+
+        self._vg = jax.jit(jax.value_and_grad(joint, has_aux=True))
+
+    def __call__(self, X, bargs):
+        (f, aux), g = self._vg(X, *bargs)
+        return float(f), np.asarray(g), aux
+
+
+def optimize_parallel(setup, settings: Settings, progress: Callable[[Progress], None] | None = None,
+                      cancel: Callable[[], bool] | None = None):
+    """Same contract and return value as optimize.optimize."""
+    from scipy.optimize import minimize
+
+    T = setup.kin_qpos_frames.shape[0]
+    plan = plan_windows(T, setup.fps, settings)
+    obj = cached_objective(setup, settings, plan)
+    W = len(plan.starts)
+    joint = JointObjective(obj, plan)
+    per = [_window_args(setup, plan, s, setup.kin_qpos_frames[s], setup.kin_qvel_frames[s], True) for s in plan.starts]
+    bargs = tuple(np.stack([a[i] for a in per]) for i in range(len(per[0])))
+    n = obj.n_vars
+    rng = np.random.default_rng(settings.seed)
+    t0 = time.time()
+    best = {"f": math.inf, "x": np.zeros(W * n)}
+    hist: list[float] = []
+    counters = {"evals": 0, "basin": 0, "iter": 0}
+
+    def fun(x):
+        if cancel is not None and cancel():
+            raise Cancelled()
+        f, g, aux = joint(x.reshape(W, n), bargs)
+        counters["evals"] += 1
+        if not (np.isfinite(f) and np.all(np.isfinite(g))):
+            return 1e12, np.zeros_like(x)
+        if f < best["f"]:
+            best.update(f=f, x=x.copy())
+            if progress is not None:
+                qf = np.asarray(aux[1])
+                cur = setup.kin_qpos_frames.copy()
+                for k, s in enumerate(plan.starts):
+                    cur[s: s + plan.frames + 1] = qf[k]
+                progress(Progress(0, 1, counters["basin"], counters["iter"], counters["evals"], f, f, cur,
+                                  time.time() - t0))
+        return f, np.array(g).reshape(-1)
+
+    def cb(*_):
+        counters["iter"] += 1
+        hist.append(best["f"])
+
+    method = "BFGS" if W * n <= 6000 else "L-BFGS-B"  # dense inverse Hessian beyond that is GBs
+    x_cur, f_cur = np.zeros(W * n), math.inf
+    cancelled = False
+    try:
+        for b in range(max(1, settings.basin_steps)):
+            counters["basin"], counters["iter"] = b, 0
+            x0 = x_cur.copy()
+            if b:
+                x0.reshape(W, n)[:, : obj.n_knot] += rng.normal(0, settings.basin_stepsize_rad, (W, obj.n_knot))
+            r = minimize(fun, x0, jac=True, method=method, callback=cb, options={"maxiter": settings.iterations})
+            T_b = settings.basin_temperature * max(abs(f_cur), 1e-9) if np.isfinite(f_cur) else 1.0
+            if r.fun < f_cur or rng.random() < math.exp(-(r.fun - f_cur) / T_b):
+                x_cur, f_cur = r.x, float(r.fun)
+    except Cancelled:
+        cancelled = True
+
+    # replay: window k starts from window k-1's simulated state at the join (exact continuity)
+    X = best["x"].reshape(W, n)
+    nstep = plan.steps_per_frame
+    qpos_frames = setup.kin_qpos_frames.copy()
+    step_q, step_v, step_u = [], [], []
+    q0, v0 = None, None
+    for k, s in enumerate(plan.starts):
+        if k == 0:
+            args = per[0]
+            x = X[0]
+        else:
+            args = _window_args(setup, plan, s, q0, v0, False)
+            x = X[k]
+        _, aux = obj.value(x, args)
+        qf, vf, _, u, qb, vb = (np.asarray(a) if not isinstance(a, dict) else a for a in aux)
+        stop = plan.starts[k + 1] if k + 1 < W else s + plan.frames
+        keep = stop - s
+        qpos_frames[s: stop + 1] = qf[: keep + 1]
+        step_q.append(qb[: keep * nstep])
+        step_v.append(vb[: keep * nstep])
+        step_u.append(u[: keep * nstep])
+        q0, v0 = qf[keep], vf[keep]
+    if progress is not None:
+        progress(Progress(0, 1, counters["basin"], counters["iter"], counters["evals"], best["f"], best["f"],
+                          qpos_frames.copy(), time.time() - t0))
+    return {
+        "plan": plan, "options": obj.options, "model": obj.model, "qpos_frames": qpos_frames,
+        "qpos_steps": np.concatenate(step_q), "qvel_steps": np.concatenate(step_v),
+        "targets_steps": np.concatenate(step_u), "loss_history": np.asarray(hist), "cancelled": cancelled,
+        "frames_done": T,
+    }
