@@ -41,11 +41,11 @@ class SceneView:
         for k in self._bodies:
             for _, h in self._bodies[k]:
                 h.remove()
-            self._bodies[k] = []
-        for key, rgb in (("kin", KIN_RGB), ("phys", PHYS_RGB)):
-            for bi, (v, f) in meshes.body_meshes(shape).items():
-                self._bodies[key].append(
-                    (bi, self.scene.add_mesh_simple(f"/{key}/b{bi}", v, f, color=rgb, visible=key == "kin")))
+        body_meshes = meshes.body_meshes(shape)
+        new = {key: [(bi, self.scene.add_mesh_simple(f"/{key}/b{bi}", v, f, color=rgb, visible=key == "kin"))
+                     for bi, (v, f) in body_meshes.items()]
+               for key, rgb in (("kin", KIN_RGB), ("phys", PHYS_RGB))}
+        self._bodies = new  # one assignment: readers see the old bodies or the new ones
 
     def set_camera(self, world_from_camera: np.ndarray, image_size, intrinsics) -> None:
         T = np.asarray(world_from_camera)

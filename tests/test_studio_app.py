@@ -273,3 +273,27 @@ def test_uploads_replace_or_keep_the_clip(studio_no_browser, tmp_path):
     assert st.session.estimates_name == "inputs/new_est.npz"
     assert st.tracks.body.height_m == pytest.approx(1.6) and st.tracks.n_frames == N_FRAMES
     st.tick()
+
+
+def test_estimate_button_and_camera_gizmo_set_the_ground(studio_no_browser):
+    from types import SimpleNamespace
+
+    from diffphy_core import quat
+
+    st, _ = studio_no_browser
+    st._estimate_ground(SimpleNamespace(client=None))
+    assert st.session.edits.world_from_camera is not None
+    np.testing.assert_allclose(st.session.edits.world_from_camera, st.tracks.estimated_world_from_camera)
+    # a gizmo drag that ends at a new camera pose becomes the ground edit
+    st.tick()
+    g = st.view.ground_gizmo
+    q = quat.normalize(np.array([0.9, 0.1, -0.2, 0.3]))
+    g.position, g.wxyz = (0.1, -0.2, 1.9), q
+    n = len(st.session._undo)
+    st.on_ground_gizmo("update")  # mid-drag: nothing recorded yet
+    assert len(st.session._undo) == n
+    st.on_ground_gizmo("end")
+    T = np.asarray(st.session.edits.world_from_camera)
+    np.testing.assert_allclose(T[:3, 3], (0.1, -0.2, 1.9))
+    np.testing.assert_allclose(T[:3, :3], quat.to_matrix(q), atol=1e-9)
+    np.testing.assert_allclose(st.tracks.world_from_camera, T)

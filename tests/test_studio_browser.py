@@ -120,8 +120,10 @@ def test_timeline_moves_the_body(studio, page):
     for _ in range(8):
         page.keyboard.press("ArrowRight")
     _wait(lambda: st.ui.frame == 8, 10, "the frame slider to reach frame 8")
-    _wait(lambda: not np.allclose(st.view.body_pose_of("kin"), before), 10, "the body to move")
-    # the pelvis walks forward at 0.2 m/s: 8 frames at 30 fps are 5.3 cm (the ground may rotate the axes)
+    # the pelvis sent to the browser is the kinematic track's root at frame 8
+    target = st.tracks.kin_qpos[8, :3]
+    _wait(lambda: np.allclose(st.view.body_pose_of("kin"), target, atol=1e-6), 10, "the body to reach frame 8")
+    # the clip's pelvis walks at 0.2 m/s: 8 frames at 30 fps are 5.3 cm
     moved = np.linalg.norm(st.view.body_pose_of("kin") - before)
     assert 0.03 < moved < 0.09, moved
     time.sleep(1.0)
