@@ -225,7 +225,18 @@ def capsule_endpoints_world(shape: BodyShape, body_pos, body_quat):
 
 
 # ---------------------------------------------------------------- MuJoCo spec
-def body_spec(shape: BodyShape, kd: float = 5.0, armature: float = 0.01, friction: float = 0.8):
+#: bodies whose capsules collide with the world, per contact set. "all" is every capsule; "lower"
+#: keeps what touches the ground or a seat in standing, walking, jumping, sitting and kneeling
+#: (feet, shanks, thighs, pelvis, hands), which roughly halves the contact rows MJX solves per step.
+CONTACT_SETS = {
+    "all": BODIES,
+    "lower": ("pelvis", "l_hip", "r_hip", "l_knee", "r_knee", "l_ankle", "r_ankle", "l_wrist", "r_wrist"),
+    "feet": ("l_ankle", "r_ankle"),
+}
+
+
+def body_spec(shape: BodyShape, kd: float = 5.0, armature: float = 0.01, friction: float = 0.8,
+              contact: str = "all"):
     """MjSpec with the body under the worldbody: free root, 16 ball joints (damping = kd, so the
     derivative term of the PD controller is integrated implicitly), capsules whose masses follow
     de Leva with inertia from their geometry, and a site per landmark."""
@@ -235,6 +246,7 @@ def body_spec(shape: BodyShape, kd: float = 5.0, armature: float = 0.01, frictio
     spec.modelname = "diffphy_body"
     spec.compiler.degree = False
     handles = {}
+    colliding = set(CONTACT_SETS[contact])
     for i, b in enumerate(BODIES):
         parent = spec.worldbody if i == 0 else handles[skeleton.PARENT[b]]
         body = parent.add_body(name=b, pos=shape.offsets_m[i].tolist())
@@ -249,7 +261,7 @@ def body_spec(shape: BodyShape, kd: float = 5.0, armature: float = 0.01, frictio
             body.add_geom(name=f"{b}_c{k}", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
                           fromto=shape.capsule_fromto_m[g].tolist(), size=[shape.capsule_radius_m[g], 0, 0],
                           mass=float(shape.body_mass_kg[i] * vols[k] / vols.sum()),
-                          friction=[friction, 0.005, 0.0001], contype=1, conaffinity=0,
+                          friction=[friction, 0.005, 0.0001], contype=int(b in colliding), conaffinity=0,
                           rgba=[0.85, 0.55, 0.35, 1.0])
     for li, (name, b, _) in enumerate(skeleton.LANDMARK_DEFS):
         handles[b].add_site(name=f"lm_{name}", pos=shape.landmark_offsets_m[li].tolist(), size=[0.01, 0, 0])

@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -221,7 +222,9 @@ def validate(est: KinematicEstimates, path="<estimates>", n_video_frames: int | 
                          "check that the estimator found the person; re-run detection.", "confidence_2d")
     j = est.joints_3d[np.isfinite(est.joints_3d).all(-1)]
     if j.size:
-        spread = np.nanmedian(np.linalg.norm(est.joints_3d - np.nanmean(est.joints_3d, 1, keepdims=True), axis=-1))
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN (dropped) frames are expected
+            spread = np.nanmedian(np.linalg.norm(est.joints_3d - np.nanmean(est.joints_3d, 1, keepdims=True), axis=-1))
         if spread > 5.0:
             raise InputError(path, f"joints look like millimetres or centimetres, not metres (median distance to the body centre {spread:.1f}).",
                              "divide joints_3d by 1000 (mm) or 100 (cm).", "joints_3d")

@@ -46,6 +46,7 @@ class Settings:
     basin_stepsize_rad: float = 0.05  # std of the basin-hopping perturbation of the PD targets
     basin_temperature: float = 0.05  # Metropolis temperature, relative to the current loss
     solver_iterations: int = 4
+    contact: str = "all"  # capsules that collide with the world: all, lower, feet (body.CONTACT_SETS)
     mode: str = "auto"  # "sequential" (windows in order), "parallel" (all windows batched), "auto": parallel on a GPU
 
     def weights(self) -> LossWeights:
@@ -98,7 +99,7 @@ class WindowObjective:
         jax.config.update("jax_enable_x64", True)
         self.setup, self.settings, self.plan = setup, settings, plan
         self.options = sim.SimOptions(dt_s=plan.dt_s, kp=settings.kp, kd=settings.kd,
-                                      solver_iterations=settings.solver_iterations)
+                                      solver_iterations=settings.solver_iterations, contact=settings.contact)
         self.model = sim.build_model(setup.body, setup.scene, self.options)
         self.rollout = sim.MjxRollout(self.model, self.options)
         F, n = plan.frames, plan.steps_per_frame
@@ -169,7 +170,7 @@ def cached_objective(setup, settings: Settings, plan: WindowPlan) -> WindowObjec
     process (the studio's second run, the next clip of a batch with the same body); the persistent
     JAX cache serves repeats across processes."""
     compile_fields = (settings.kp, settings.kd, settings.w_root, settings.w_joint, settings.w_image,
-                      settings.w_limit, settings.solver_iterations)
+                      settings.w_limit, settings.solver_iterations, settings.contact)
     key = (setup.body.to_json(), setup.scene.to_json(), tuple(np.asarray(setup.intrinsics).tolist()),
            compile_fields, plan.frames, plan.steps_per_frame, plan.dt_s)
     if key not in _OBJECTIVES:

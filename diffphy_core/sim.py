@@ -32,13 +32,15 @@ class SimOptions:
     ls_iterations: int = 4
     armature: float = 0.01  # kg m^2, stabilises the light distal links at ms steps
     friction: float = 0.8
+    contact: str = "all"  # which capsules collide with the world: body.CONTACT_SETS
 
 
 def build_spec(body: BodyShape, scene: Scene, options: SimOptions):
     """MjSpec of body + ground plane (z = 0) + scene boxes, with options applied."""
     import mujoco
 
-    spec = body_spec(body, kd=options.kd, armature=options.armature, friction=scene.friction)
+    spec = body_spec(body, kd=options.kd, armature=options.armature, friction=scene.friction,
+                     contact=options.contact)
     spec.option.timestep = options.dt_s
     spec.option.iterations = options.solver_iterations
     spec.option.ls_iterations = options.ls_iterations

@@ -20,8 +20,10 @@ out, args = sys.argv[1], sys.argv[2:]
 batches = tuple(int(b) for b in (args[0] if args else "1,8,64,256").split(","))
 steps = int(args[1]) if len(args) > 1 else 960
 dt = float(args[2]) if len(args) > 2 else 0.001
-r = run_speed(steps, dt, batches, repeats=3, log=lambda s: print(s, flush=True))
-json.dump(r, open(f"{out}/speed_{steps}_{dt}.json", "w"), indent=2)
+contact = args[3] if len(args) > 3 else "all"
+single = (args[4] != "batch-only") if len(args) > 4 else True
+r = run_speed(steps, dt, batches, repeats=2, log=lambda s: print(s, flush=True), contact=contact, single=single)
+json.dump(r, open(f"{out}/speed_{steps}_{dt}_{contact}.json", "w"), indent=2)
 PY
     ;;
   reconstruct)

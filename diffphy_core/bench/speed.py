@@ -32,7 +32,9 @@ def _peak_rss_mb() -> float:
 
 
 def run_speed(window_steps: int = 960, sim_dt_s: float = 0.001, batches=(1, 8, 64, 256), repeats: int = 3,
-              demo_seconds: float = 2.0, max_batch_s: float = 120.0, log=print) -> dict:
+              demo_seconds: float = 2.0, max_batch_s: float = 120.0, log=print, contact: str = "all",
+              solver_iterations: int = 4, single: bool = True) -> dict:
+    """single=False skips the C floor, MJX forward and one-window timings (batched throughput only)."""
     import jax
     import jax.numpy as jnp
     import mujoco
@@ -48,12 +50,14 @@ def run_speed(window_steps: int = 960, sim_dt_s: float = 0.001, batches=(1, 8, 6
     tmp = Path(tempfile.mkdtemp(prefix="diffphy-bench-"))
     synth.make_demo(tmp, seed=0, seconds=demo_seconds)
     est = load(tmp / "estimates.npz")
-    settings = Settings(window_steps=window_steps, sim_dt_s=sim_dt_s)
+    settings = Settings(window_steps=window_steps, sim_dt_s=sim_dt_s, contact=contact,
+                        solver_iterations=solver_iterations)
     setup = pipeline._settle_initial_height(pipeline.prepare(est))
     plan = plan_windows(setup.n_frames, setup.fps, settings)
     S = plan.frames * plan.steps_per_frame
     log(f"window: {plan.frames} frames x {plan.steps_per_frame} steps = {S} steps of {plan.dt_s * 1e3:.3f} ms")
-    out = {"machine": machine_string(), "window_steps": S, "sim_dt_s": plan.dt_s, "compile_s": {}, "throughput": {}}
+    out = {"machine": machine_string(), "window_steps": S, "sim_dt_s": plan.dt_s, "contact": contact,
+           "solver_iterations": solver_iterations, "compile_s": {}, "throughput": {}}
 
     t = time.perf_counter()
     obj = WindowObjective(setup, settings, plan)
@@ -72,6 +76,8 @@ def run_speed(window_steps: int = 960, sim_dt_s: float = 0.001, batches=(1, 8, 6
             d.qfrc_applied[6:] = sim.pd_torque(d.qpos[7:].reshape(16, 4), u, settings.kp)
             mujoco.mj_step(m, d)
 
+    if not single:
+        return _batched(obj, args, out, batches, repeats, max_batch_s, log)
     out["mujoco_c_forward_s"] = _median_time(c_roll, repeats)
     log(f"MuJoCo C forward       {out['mujoco_c_forward_s']:.3f} s")
 
@@ -89,27 +95,7 @@ def run_speed(window_steps: int = 960, sim_dt_s: float = 0.001, batches=(1, 8, 6
     out["loss_grad_s"] = _median_time(lambda: obj.value_and_grad(x, args), repeats)
     log(f"MJX loss + gradient    {out['loss_grad_s']:.3f} s  (compile {out['compile_s']['loss_grad']:.1f} s)")
 
-    rng = np.random.default_rng(0)
-    for B in batches:
-        X = jnp.asarray(0.01 * rng.normal(size=(B, obj.n_vars)))
-        bargs = tuple(jnp.broadcast_to(jnp.asarray(a), (B,) + np.shape(a)) for a in args)
-        try:
-            t = time.perf_counter()
-            jax.block_until_ready(obj.batched_value_and_grad(X, bargs))
-            c = time.perf_counter() - t
-            obj._batched_vg = None  # next batch size compiles afresh; keep this one's timing honest
-            obj.batched_value_and_grad(X, bargs)
-            dt = _median_time(lambda: jax.block_until_ready(obj.batched_value_and_grad(X, bargs)), max(1, repeats - 1))
-        except Exception as e:  # out of memory at large batches: record and stop growing
-            log(f"batch {B}: failed ({type(e).__name__}: {str(e)[:120]})")
-            out["throughput"][str(B)] = None
-            break
-        out["compile_s"][f"batch_{B}"] = c
-        out["throughput"][str(B)] = B / dt
-        log(f"batch {B:4d}: {dt:.3f} s per batch, {B / dt:8.1f} window-gradients/s (compile {c:.1f} s)")
-        if dt > max_batch_s:
-            break
-    out["peak_rss_mb"] = _peak_rss_mb()
+    _batched(obj, args, out, batches, repeats, max_batch_s, log)
     out["ratio_paper_loss_grad"] = PAPER_LOSS_GRAD_S / out["loss_grad_s"]
     out["ratio_loss_grad_to_c_forward"] = out["loss_grad_s"] / out["mujoco_c_forward_s"]
     out["ratio_mjx_forward_to_c_forward"] = out["mjx_forward_s"] / out["mujoco_c_forward_s"]
@@ -121,19 +107,48 @@ def run_speed(window_steps: int = 960, sim_dt_s: float = 0.001, batches=(1, 8, 6
     return out
 
 
+def _batched(obj, args, out, batches, repeats, max_batch_s, log) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(0)
+    for B in batches:
+        X = jnp.asarray(0.01 * rng.normal(size=(B, obj.n_vars)))
+        bargs = tuple(jnp.broadcast_to(jnp.asarray(a), (B,) + np.shape(a)) for a in args)
+        try:
+            t = time.perf_counter()
+            jax.block_until_ready(obj.batched_value_and_grad(X, bargs))
+            c = time.perf_counter() - t
+            dt = _median_time(lambda: jax.block_until_ready(obj.batched_value_and_grad(X, bargs)), max(1, repeats - 1))
+        except Exception as e:  # out of memory at large batches: record and stop growing
+            log(f"batch {B}: failed ({type(e).__name__}: {str(e)[:120]})")
+            out["throughput"][str(B)] = None
+            break
+        out["compile_s"][f"batch_{B}"] = c
+        out["throughput"][str(B)] = B / dt
+        log(f"batch {B:4d}: {dt:.3f} s per batch, {B / dt:8.1f} window-gradients/s (compile {c:.1f} s)")
+        if dt > max_batch_s:
+            break
+    out["peak_rss_mb"] = _peak_rss_mb()
+    return out
+
+
 def register(bsub) -> None:
     p = bsub.add_parser("speed", help="MuJoCo C floor, MJX forward, loss+gradient, batched throughput")
     p.add_argument("--window-steps", type=int, default=960)
     p.add_argument("--sim-dt", type=float, default=0.001, help="simulation step, seconds")
     p.add_argument("--batches", default="1,8,64,256", help="comma-separated batch sizes")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--contact", choices=("all", "lower", "feet"), default="all", help="capsules that collide")
+    p.add_argument("--solver-iterations", type=int, default=4)
     p.add_argument("--json", type=Path)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     batches = tuple(int(b) for b in args.batches.split(",") if b)
-    out = run_speed(args.window_steps, args.sim_dt, batches, args.repeats, log=lambda s: print(s, flush=True))
+    out = run_speed(args.window_steps, args.sim_dt, batches, args.repeats, log=lambda s: print(s, flush=True),
+                    contact=args.contact, solver_iterations=args.solver_iterations)
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2))
         print(f"wrote {args.json}", file=sys.stderr)

@@ -25,6 +25,8 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--mode", choices=("auto", "sequential", "parallel"), default=d.mode,
                    help="windows in order (exactly continuous) or all at once (batched; default on a GPU)")
+    p.add_argument("--contact", choices=("all", "lower", "feet"), default=d.contact,
+                   help="capsules that collide with ground and boxes (fewer is faster)")
     p.add_argument("--device", choices=("auto", "cpu", "gpu"), default="auto", help="JAX device (gpu needs the gpu extra)")
     p.add_argument("--seconds", type=float, help="only the first S seconds of the clip")
     p.add_argument("--height", type=float, help="subject height, metres (overrides the estimate)")
@@ -82,7 +84,8 @@ def run(args) -> int:
         if args.seconds:
             ref = ref.slice(0, est.n_frames)
     settings = Settings(window_steps=args.window_steps, basin_steps=args.basin_steps, iterations=args.iterations,
-                        sim_dt_s=args.sim_dt, seed=args.seed, mode=args.mode)
+                        sim_dt_s=args.sim_dt, seed=args.seed, mode=args.mode,
+                        contact=args.contact)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
