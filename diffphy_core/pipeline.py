@@ -100,6 +100,13 @@ def prepare(est: KinematicEstimates, scene: Scene | None = None, body: body_mod.
     shape = body if body is not None else body_mod.body_from_estimates(est)
     w = np.where(np.isfinite(lm3).all(-1), np.maximum(conf, 0.05 * (conf > 0)), 0.0)
     qpos_cam = retarget.solve_ik(shape, lm3, w)
+    if est.joint_rotations is not None:
+        # the estimator's own joint rotations as a second starting pose; keep whichever fits better
+        init = np.concatenate([qpos_cam[:, :7], est.joint_rotations.reshape(est.n_frames, -1)], 1)
+        alt = retarget.solve_ik(shape, lm3, w, init_qpos=init)
+        err_alt = np.nanmean(retarget.landmark_error_m(shape, alt, lm3, w), 1)
+        better = err_alt < np.nanmean(retarget.landmark_error_m(shape, qpos_cam, lm3, w), 1)
+        qpos_cam[better] = alt[better]
     if scene is None:
         scene = Scene(world_from_camera=ground.estimate_ground(shape, qpos_cam))
     qpos = ground.qpos_to_world(qpos_cam, scene.world_from_camera)

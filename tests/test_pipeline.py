@@ -1,5 +1,7 @@
 """End to end on a short clip of the built-in demo: optimisation lowers the loss and the physics
 result skates and jitters less than its kinematic input."""
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -59,3 +61,23 @@ def test_cancel_keeps_best_so_far(demo_setup, demo_estimates, tiny_settings, tin
 def test_bad_frame_mask_shape_is_checked(demo_estimates):
     with pytest.raises(InputError):
         pipeline.prepare(demo_estimates, bad_frames=np.zeros(3, bool))
+
+
+def test_estimator_joint_rotations_seed_the_retargeting(demo_dir):
+    """The demo's ground truth carries the true joint rotations: given them, the kinematic track
+    reproduces the true landmarks at least as well as without."""
+    from diffphy_core import estimates
+
+    gt = estimates.load(demo_dir / "ground_truth.npz").slice(0, 6)
+    assert gt.joint_rotations is not None
+    lm3, _, _ = gt.landmarks()
+    without = pipeline.prepare(dataclasses.replace(gt, joint_rotations=None))
+    with_rot = pipeline.prepare(gt)
+
+    def err(s):
+        cam = s.scene.camera_from_world
+        pred = s.kin_landmarks_world @ cam[:3, :3].T + cam[:3, 3]
+        return np.nanmean(np.linalg.norm(pred - lm3, axis=-1))
+
+    assert err(with_rot) <= err(without) + 1e-6
+    assert err(with_rot) < 0.03
