@@ -128,7 +128,10 @@ def test_gradient_matches_finite_differences(tiny_objective, demo_setup):
     assert (aux[0][:, 2] < setup.body.standing_root_height_m + 0.05).all()
     F = plan.frames
     knot = lambda k, j, c: k * 48 + j * 3 + c  # noqa: E731
-    dirs = [knot(1, 4, 1), knot(F // 2, 7, 0), knot(F, 0, 1), obj.n_knot + 0, obj.n_knot + 54 + 2]
+    # PD targets of shoulder, spine and wrist, the root's forward position, the left shoulder's
+    # initial angular velocity: none of them makes or breaks a foot contact (a vertical root
+    # velocity does, and its loss is not differentiable there)
+    dirs = [knot(1, 4, 1), knot(F // 2, 7, 0), knot(F, 0, 1), obj.n_knot + 0, obj.n_knot + 54 + 6 + 3 * 4 + 1]
     for i in dirs:
         e = np.zeros_like(x)
         h = 1e-5
