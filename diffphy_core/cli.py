@@ -21,13 +21,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="diffphy", description="DiffPhy Studio: physically plausible motion from video.")
     sub = p.add_subparsers(dest="command", required=True)
     for name in COMMANDS:
-        try:
-            mod = importlib.import_module(f"diffphy_core.commands.{name}")
-        except ModuleNotFoundError as e:
-            if e.name == f"diffphy_core.commands.{name}":
-                continue  # command not built in this checkout
-            raise
-        mod.register(sub)
+        importlib.import_module(f"diffphy_core.commands.{name}").register(sub)
     return p
 
 

@@ -10,10 +10,4 @@ def register(sub) -> None:
     p = sub.add_parser("bench", help="benchmarks (speed, accuracy, pose2sim); JSON out, table on stdout")
     bsub = p.add_subparsers(dest="bench", required=True)
     for name in BENCHES:
-        try:
-            mod = importlib.import_module(f"diffphy_core.bench.{name}")
-        except ModuleNotFoundError as e:
-            if e.name == f"diffphy_core.bench.{name}":
-                continue
-            raise
-        mod.register(bsub)
+        importlib.import_module(f"diffphy_core.bench.{name}").register(bsub)
