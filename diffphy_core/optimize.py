@@ -46,6 +46,7 @@ class Settings:
     basin_stepsize_rad: float = 0.05  # std of the basin-hopping perturbation of the PD targets
     basin_temperature: float = 0.05  # Metropolis temperature, relative to the current loss
     solver_iterations: int = 4
+    max_line_search_evals: int = 10  # evaluations without an accepted BFGS step that end a local search
     contact: str = "all"  # capsules that collide with the world: all, lower, feet (body.CONTACT_SETS)
     mode: str = "auto"  # "sequential" (windows in order), "parallel" (all windows batched), "auto": parallel on a GPU
 
@@ -64,6 +65,11 @@ class Progress:
     best_loss: float  # best loss of this window so far
     qpos_frames: np.ndarray | None  # (T, 71) best motion so far for the whole clip (kinematic past it)
     elapsed_s: float = 0.0
+
+
+class _LineSearchStalled(Exception):
+    """A BFGS line search spent max_line_search_evals without an accepted step: on the contact
+    objective's kinks that means the local search is done (scipy would keep trying for minutes)."""
 
 
 @dataclasses.dataclass
@@ -214,19 +220,25 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
             base_q0, base_v0 = state_q[start], state_v[start]
         args = _window_args(setup, plan, start, base_q0, base_v0, free)
         best = {"f": math.inf, "x": np.zeros(obj.n_vars), "aux": None}
-        counters = {"evals": 0, "basin": 0, "iter": 0}
+        counters = {"evals": 0, "basin": 0, "iter": 0, "since_iter": 0}
+        basin_best = {"f": math.inf, "x": None}
 
         def fun(x):
             if cancel is not None and cancel():
                 raise Cancelled()
+            if counters["since_iter"] >= settings.max_line_search_evals:
+                raise _LineSearchStalled()
             f, g, aux = obj.value_and_grad(x, args)
             g = np.array(g)
             counters["evals"] += 1
+            counters["since_iter"] += 1
             if not (np.isfinite(f) and np.all(np.isfinite(g))):
                 # a NaN rollout: reject the point (the line search backs off) and keep going
                 return 1e12, np.zeros_like(x)
             if not free:
                 g[obj.n_knot:] = 0.0
+            if f < basin_best["f"]:
+                basin_best.update(f=f, x=x.copy())
             if f < best["f"]:
                 best.update(f=f, x=x.copy(), aux=aux)
                 if progress is not None:
@@ -239,6 +251,7 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
 
         def cb(*_):
             counters["iter"] += 1
+            counters["since_iter"] = 0
             history.append(best["f"])
 
         x_cur = np.zeros(obj.n_vars)
@@ -253,13 +266,18 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
                     x_start[: obj.n_knot] += rng.normal(0, settings.basin_stepsize_rad, obj.n_knot)
                     if free:
                         x_start[obj.n_knot:] += rng.normal(0, 0.1 * settings.basin_stepsize_rad, 108)
-                r = minimize(fun, x_start, jac=True, method="BFGS", callback=cb,
-                             options={"maxiter": settings.iterations, "gtol": 1e-9})
-                f_new = float(r.fun)
+                counters["since_iter"] = 0
+                basin_best.update(f=math.inf, x=x_start)
+                try:
+                    r = minimize(fun, x_start, jac=True, method="BFGS", callback=cb,
+                                 options={"maxiter": settings.iterations, "gtol": 1e-9})
+                    x_new, f_new = r.x, float(r.fun)
+                except _LineSearchStalled:
+                    x_new, f_new = basin_best["x"], basin_best["f"]
                 # Metropolis: always accept improvements, sometimes accept worse basins
                 T_b = settings.basin_temperature * max(abs(f_cur), 1e-9) if np.isfinite(f_cur) else 1.0
                 if f_new < f_cur or rng.random() < math.exp(-(f_new - f_cur) / T_b):
-                    x_cur, f_cur = r.x, f_new
+                    x_cur, f_cur = x_new, f_new
         except Cancelled:
             cancelled = True
         if best["aux"] is None:  # cancelled before the first evaluation: simulate the start point

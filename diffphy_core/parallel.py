@@ -16,7 +16,8 @@ from typing import Callable
 import numpy as np
 
 from .errors import Cancelled
-from .optimize import Progress, Settings, WindowPlan, _window_args, cached_objective, plan_windows
+from .optimize import (Progress, Settings, WindowPlan, _LineSearchStalled, _window_args, cached_objective,
+                       plan_windows)
 
 #: weights of the join penalty: positions (m^2) and rotations (rad^2), and velocities ((m/s)^2, (rad/s)^2)
 JOIN_POSE_WEIGHT = 1000.0
@@ -76,15 +77,21 @@ def optimize_parallel(setup, settings: Settings, progress: Callable[[Progress], 
     t0 = time.time()
     best = {"f": math.inf, "x": np.zeros(W * n)}
     hist: list[float] = []
-    counters = {"evals": 0, "basin": 0, "iter": 0}
+    counters = {"evals": 0, "basin": 0, "iter": 0, "since_iter": 0}
+    basin_best = {"f": math.inf, "x": None}
 
     def fun(x):
         if cancel is not None and cancel():
             raise Cancelled()
+        if counters["since_iter"] >= settings.max_line_search_evals:
+            raise _LineSearchStalled()
         f, g, aux = joint(x.reshape(W, n), bargs)
         counters["evals"] += 1
+        counters["since_iter"] += 1
         if not (np.isfinite(f) and np.all(np.isfinite(g))):
             return 1e12, np.zeros_like(x)
+        if f < basin_best["f"]:
+            basin_best.update(f=f, x=x.copy())
         if f < best["f"]:
             best.update(f=f, x=x.copy())
             if progress is not None:
@@ -98,6 +105,7 @@ def optimize_parallel(setup, settings: Settings, progress: Callable[[Progress], 
 
     def cb(*_):
         counters["iter"] += 1
+        counters["since_iter"] = 0
         hist.append(best["f"])
 
     method = "BFGS" if W * n <= 6000 else "L-BFGS-B"  # dense inverse Hessian beyond that is GBs
@@ -109,10 +117,16 @@ def optimize_parallel(setup, settings: Settings, progress: Callable[[Progress], 
             x0 = x_cur.copy()
             if b:
                 x0.reshape(W, n)[:, : obj.n_knot] += rng.normal(0, settings.basin_stepsize_rad, (W, obj.n_knot))
-            r = minimize(fun, x0, jac=True, method=method, callback=cb, options={"maxiter": settings.iterations})
+            counters["since_iter"] = 0
+            basin_best.update(f=math.inf, x=x0)
+            try:
+                r = minimize(fun, x0, jac=True, method=method, callback=cb, options={"maxiter": settings.iterations})
+                x_new, f_new = r.x, float(r.fun)
+            except _LineSearchStalled:
+                x_new, f_new = basin_best["x"], basin_best["f"]
             T_b = settings.basin_temperature * max(abs(f_cur), 1e-9) if np.isfinite(f_cur) else 1.0
-            if r.fun < f_cur or rng.random() < math.exp(-(r.fun - f_cur) / T_b):
-                x_cur, f_cur = r.x, float(r.fun)
+            if f_new < f_cur or rng.random() < math.exp(-(f_new - f_cur) / T_b):
+                x_cur, f_cur = x_new, f_new
     except Cancelled:
         cancelled = True
 
