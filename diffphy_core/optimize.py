@@ -46,7 +46,7 @@ class Settings:
     basin_stepsize_rad: float = 0.05  # std of the basin-hopping perturbation of the PD targets
     basin_temperature: float = 0.05  # Metropolis temperature, relative to the current loss
     solver_iterations: int = 4
-    max_line_search_evals: int = 10  # evaluations without an accepted BFGS step that end a local search
+    max_line_search_evals: int = 20  # evaluations without an accepted BFGS step that end a local search
     contact: str = "all"  # capsules that collide with the world: all, lower, feet (body.CONTACT_SETS)
     mode: str = "auto"  # "sequential" (windows in order), "parallel" (all windows batched), "auto": parallel on a GPU
 

@@ -20,8 +20,8 @@ from .optimize import (Progress, Settings, WindowPlan, _LineSearchStalled, _wind
                        plan_windows)
 
 #: weights of the join penalty: positions (m^2) and rotations (rad^2), and velocities ((m/s)^2, (rad/s)^2)
-JOIN_POSE_WEIGHT = 1000.0
-JOIN_VEL_WEIGHT = 1.0
+JOIN_POSE_WEIGHT = 100.0
+JOIN_VEL_WEIGHT = 0.01
 
 
 class JointObjective:

@@ -67,4 +67,4 @@ def tiny_objective(demo_setup, tiny_settings):
     from diffphy_core import optimize
 
     plan = optimize.plan_windows(demo_setup.n_frames, demo_setup.fps, tiny_settings)
-    return optimize.WindowObjective(demo_setup, tiny_settings, plan)
+    return optimize.cached_objective(demo_setup, tiny_settings, plan)

@@ -81,3 +81,17 @@ def test_estimator_joint_rotations_seed_the_retargeting(demo_dir):
 
     assert err(with_rot) <= err(without) + 1e-6
     assert err(with_rot) < 0.03
+
+
+def test_parallel_mode_batches_windows_and_stays_continuous(demo_setup, demo_estimates, tiny_settings,
+                                                            tiny_objective):
+    """The GPU path on the CPU: all windows in one batched objective, then replayed in order."""
+    settings = dataclasses.replace(tiny_settings, mode="parallel", basin_steps=1)
+    seen = []
+    res = pipeline.reconstruct(demo_estimates.slice(0, demo_setup.n_frames), settings=settings,
+                               setup=demo_setup, progress=seen.append)
+    assert np.isfinite(res.qpos_frames).all()
+    assert seen[-1].best_loss < 0.9 * seen[0].best_loss
+    step = np.linalg.norm(np.diff(res.qpos_steps[:, :3], axis=0), axis=1)
+    assert step.max() < 0.02  # the replay is one continuous simulation
+    assert res.qpos_steps.shape[0] == (res.n_frames - 1) * res.settings["steps_per_frame"]
