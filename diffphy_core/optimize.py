@@ -168,6 +168,35 @@ class WindowObjective:
         return float(f), aux
 
 
+def local_search(fun, x_start, settings: Settings, callback, counters: dict, basin_best: dict,
+                 method: str = "BFGS"):
+    """One basin's local search: scipy BFGS (L-BFGS-B for very large problems) from x_start.
+    A stalled line search ends it at the best point the basin evaluated. Returns (x, f)."""
+    from scipy.optimize import minimize
+
+    counters["since_iter"] = 0
+    basin_best.update(f=math.inf, x=x_start)
+    opts = {"maxiter": settings.iterations}
+    if method == "BFGS":
+        opts["gtol"] = 1e-9
+    try:
+        r = minimize(fun, x_start, jac=True, method=method, callback=callback, options=opts)
+        return r.x, float(r.fun)
+    except _LineSearchStalled:
+        return basin_best["x"], basin_best["f"]
+
+
+def metropolis_accept(f_new: float, f_cur: float, settings: Settings, rng: np.random.Generator) -> bool:
+    """Basin hopping's Metropolis rule: always take an improvement, a worse basin with probability
+    exp(-(f_new - f_cur) / T), T relative to the current loss."""
+    if f_new < f_cur:
+        return True
+    if not np.isfinite(f_cur):
+        return True
+    T_b = settings.basin_temperature * max(abs(f_cur), 1e-9)
+    return bool(rng.random() < math.exp(-(f_new - f_cur) / T_b))
+
+
 _OBJECTIVES: dict = {}
 
 
@@ -198,8 +227,6 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
     """Run windowed Basin-BFGS. Returns dict with per-step qpos/qvel/targets, per-frame qpos,
     loss history and whether it was cancelled. Cancel keeps the best result so far (the rest of
     the clip is then simulated with the kinematic targets)."""
-    from scipy.optimize import minimize
-
     T = setup.kin_qpos_frames.shape[0]
     plan = plan_windows(T, setup.fps, settings)
     obj = objective or cached_objective(setup, settings, plan)
@@ -266,17 +293,8 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
                     x_start[: obj.n_knot] += rng.normal(0, settings.basin_stepsize_rad, obj.n_knot)
                     if free:
                         x_start[obj.n_knot:] += rng.normal(0, 0.1 * settings.basin_stepsize_rad, 108)
-                counters["since_iter"] = 0
-                basin_best.update(f=math.inf, x=x_start)
-                try:
-                    r = minimize(fun, x_start, jac=True, method="BFGS", callback=cb,
-                                 options={"maxiter": settings.iterations, "gtol": 1e-9})
-                    x_new, f_new = r.x, float(r.fun)
-                except _LineSearchStalled:
-                    x_new, f_new = basin_best["x"], basin_best["f"]
-                # Metropolis: always accept improvements, sometimes accept worse basins
-                T_b = settings.basin_temperature * max(abs(f_cur), 1e-9) if np.isfinite(f_cur) else 1.0
-                if f_new < f_cur or rng.random() < math.exp(-(f_new - f_cur) / T_b):
+                x_new, f_new = local_search(fun, x_start, settings, cb, counters, basin_best)
+                if metropolis_accept(f_new, f_cur, settings, rng):
                     x_cur, f_cur = x_new, f_new
         except Cancelled:
             cancelled = True

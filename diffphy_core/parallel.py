@@ -17,7 +17,7 @@ import numpy as np
 
 from .errors import Cancelled
 from .optimize import (Progress, Settings, WindowPlan, _LineSearchStalled, _window_args, cached_objective,
-                       plan_windows)
+                       local_search, metropolis_accept, plan_windows)
 
 #: weights of the join penalty: positions (m^2) and rotations (rad^2), and velocities ((m/s)^2, (rad/s)^2)
 JOIN_POSE_WEIGHT = 100.0
@@ -63,8 +63,6 @@ class JointObjective:
 def optimize_parallel(setup, settings: Settings, progress: Callable[[Progress], None] | None = None,
                       cancel: Callable[[], bool] | None = None):
     """Same contract and return value as optimize.optimize."""
-    from scipy.optimize import minimize
-
     T = setup.kin_qpos_frames.shape[0]
     plan = plan_windows(T, setup.fps, settings)
     obj = cached_objective(setup, settings, plan)
@@ -117,15 +115,8 @@ def optimize_parallel(setup, settings: Settings, progress: Callable[[Progress], 
             x0 = x_cur.copy()
             if b:
                 x0.reshape(W, n)[:, : obj.n_knot] += rng.normal(0, settings.basin_stepsize_rad, (W, obj.n_knot))
-            counters["since_iter"] = 0
-            basin_best.update(f=math.inf, x=x0)
-            try:
-                r = minimize(fun, x0, jac=True, method=method, callback=cb, options={"maxiter": settings.iterations})
-                x_new, f_new = r.x, float(r.fun)
-            except _LineSearchStalled:
-                x_new, f_new = basin_best["x"], basin_best["f"]
-            T_b = settings.basin_temperature * max(abs(f_cur), 1e-9) if np.isfinite(f_cur) else 1.0
-            if f_new < f_cur or rng.random() < math.exp(-(f_new - f_cur) / T_b):
+            x_new, f_new = local_search(fun, x0, settings, cb, counters, basin_best, method)
+            if metropolis_accept(f_new, f_cur, settings, rng):
                 x_cur, f_cur = x_new, f_new
     except Cancelled:
         cancelled = True
