@@ -193,7 +193,7 @@ class Studio:
         # reconstruct
         p.run.on_click(self._guard(self._start_run))
         p.cancel.on_click(lambda ev: self.worker.cancel())
-        defaults = optimize.Settings()
+        defaults = optimize.PRESETS["fast"]
         for name, h in p.advanced.items():
             def make_adv(n, handle):
                 kind = type(getattr(defaults, n))  # int fields stay ints
@@ -256,7 +256,7 @@ class Studio:
             p.box_size.value = tuple(2.0 * np.asarray(e.boxes[sel].half_size_m))
         p.height.value = round(float(tr.body.height_m), 3)
         p.mass.value = round(float(tr.body.mass_kg), 2)
-        defaults = optimize.Settings()
+        defaults = optimize.PRESETS["fast"]
         for name, h in p.advanced.items():
             h.value = e.settings.get(name, getattr(defaults, name))
         p.bad_info.content = f"**Bad frames:** {panels.frame_ranges(e.bad_frames)}"

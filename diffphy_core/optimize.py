@@ -54,6 +54,16 @@ class Settings:
         return LossWeights(self.w_root, self.w_joint, self.w_image, self.w_limit)
 
 
+#: named settings. "paper": the paper's constants (1 ms steps, 960-step windows, 5 basins x 50
+#: BFGS iterations; hours per clip on a 2-core CPU). "fast": 5 ms steps, ~1 s windows, 2 x 15: on
+#: 1 s of the demo (2-core CPU, 485 s) it lowered foot skate 60 -> 10 %, TV 1.42 -> 0.42 m and
+#: MPJPE-G 144 -> 90 mm against the kinematic input (MPJPE and PA got worse: 23 -> 79, 15 -> 46 mm).
+PRESETS: dict[str, Settings] = {
+    "paper": Settings(),
+    "fast": Settings(window_steps=203, sim_dt_s=0.005, basin_steps=2, iterations=15),
+}
+
+
 @dataclasses.dataclass
 class Progress:
     window: int  # 0-based

@@ -6,9 +6,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
-
 def register(sub) -> None:
     from ..optimize import Settings
 
@@ -18,10 +15,13 @@ def register(sub) -> None:
     p.add_argument("--video", help="the clip's video (checks the frame count)")
     p.add_argument("--out", default="out", help="output folder (default: out)")
     p.add_argument("--reference", help="ground truth (KinematicEstimates .npz) for MPJPE-G/MPJPE/PA")
-    p.add_argument("--window-steps", type=int, default=d.window_steps)
-    p.add_argument("--basin-steps", type=int, default=d.basin_steps)
-    p.add_argument("--iterations", type=int, default=d.iterations, help="BFGS iterations per basin")
-    p.add_argument("--sim-dt", type=float, default=d.sim_dt_s, help="simulation step, seconds")
+    p.add_argument("--preset", choices=("paper", "fast"), default="paper",
+                   help="paper: 1 ms steps, 960-step windows, 5 x 50 BFGS (hours on a laptop); "
+                        "fast: 5 ms steps, ~1 s windows, 2 x 15 (minutes per second of video)")
+    p.add_argument("--window-steps", type=int, help=f"simulation steps per window (paper {d.window_steps})")
+    p.add_argument("--basin-steps", type=int, help=f"local searches per window (paper {d.basin_steps})")
+    p.add_argument("--iterations", type=int, help=f"BFGS iterations per basin (paper {d.iterations})")
+    p.add_argument("--sim-dt", type=float, help=f"simulation step, seconds (paper {d.sim_dt_s})")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--mode", choices=("auto", "sequential", "parallel"), default=d.mode,
                    help="windows in order (exactly continuous) or all at once (batched; default on a GPU)")
@@ -57,7 +57,6 @@ def run(args) -> int:
     from .. import estimates as est_mod
     from .. import metrics, pipeline
     from ..body import body_from_estimates
-    from ..optimize import Settings
 
     if args.device == "cpu":
         import jax
@@ -83,9 +82,14 @@ def run(args) -> int:
         ref = est_mod.load(args.reference)
         if args.seconds:
             ref = ref.slice(0, est.n_frames)
-    settings = Settings(window_steps=args.window_steps, basin_steps=args.basin_steps, iterations=args.iterations,
-                        sim_dt_s=args.sim_dt, seed=args.seed, mode=args.mode,
-                        contact=args.contact)
+    import dataclasses
+
+    from ..optimize import PRESETS
+
+    chosen = {"window_steps": args.window_steps, "basin_steps": args.basin_steps, "iterations": args.iterations,
+              "sim_dt_s": args.sim_dt}
+    settings = dataclasses.replace(PRESETS[args.preset], seed=args.seed, mode=args.mode, contact=args.contact,
+                                   **{k: v for k, v in chosen.items() if v is not None})
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
