@@ -37,8 +37,8 @@ def register(sub) -> None:
 class TerminalProgress:
     """One self-overwriting status line on stderr."""
 
-    def __init__(self, stream=sys.stderr):
-        self.stream = stream
+    def __init__(self, stream=None):
+        self._stream = stream
         self.last = 0.0
 
     def __call__(self, p) -> None:
@@ -48,9 +48,10 @@ class TerminalProgress:
         self.last = now
         frac = (p.window + min(1.0, (p.basin + p.iteration / max(1, self.iterations)) / max(1, self.basins))) / p.n_windows
         bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
-        self.stream.write(f"\r[{bar}] window {p.window + 1}/{p.n_windows} basin {p.basin + 1} it {p.iteration:3d} "
+        stream = self._stream or sys.stderr  # looked up now: sys.stderr may have been replaced since import
+        stream.write(f"\r[{bar}] window {p.window + 1}/{p.n_windows} basin {p.basin + 1} it {p.iteration:3d} "
                           f"loss {p.best_loss:.5g}  {p.elapsed_s:6.1f}s ")
-        self.stream.flush()
+        stream.flush()
 
 
 def run(args) -> int:
