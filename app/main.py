@@ -69,18 +69,6 @@ def demo_session() -> Session:
                           video_path=video_path if video_path.exists() else None)
 
 
-def enable_compile_cache() -> None:
-    """Keep JAX's compiled IK and rollouts on disk: the second start of the studio skips most of
-    the compile time (minutes on a small CPU)."""
-    import os
-
-    import jax
-
-    d = os.environ.get("DIFFPHY_JAX_CACHE", str(Path.home() / ".cache" / "diffphy" / "jax"))
-    jax.config.update("jax_compilation_cache_dir", d)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-
-
 def start(args, verbose: bool = True):
     """Start the server and the studio; returns (server, studio, url). The caller runs the loop."""
     import viser
@@ -88,7 +76,9 @@ def start(args, verbose: bool = True):
     from . import auth, core
     from .studio import Studio
 
-    enable_compile_cache()
+    from diffphy_core.jax_setup import configure
+
+    configure()  # float64 and the on-disk compile cache: the second start skips most compiling
     session = open_session(args)
     if verbose:
         print(f"diffphy-studio: preparing {session.folder} (body, ground, kinematic track; the first run "

@@ -42,9 +42,9 @@ class Setup:
 
 def lowest_surface_z(shape: body_mod.BodyShape, qpos: np.ndarray) -> np.ndarray:
     """(T,) height (m) of the lowest capsule surface point of each pose (T, 71)."""
-    bp, bq, _ = body_mod.forward_kinematics(shape, qpos[:, :3], qpos[:, 3:7], qpos[:, 7:].reshape(-1, 16, 4))
-    ends = body_mod.capsule_endpoints_world(shape, bp, bq)  # (T, G, 2, 3)
-    return (ends[..., 2] - shape.capsule_radius_m[None, :, None]).min(axis=(1, 2))
+    from .metrics import surface_low_points
+
+    return surface_low_points(shape, qpos)[0][..., 2].min(axis=(1, 2))
 
 
 def _frame_distance(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
