@@ -37,7 +37,8 @@ def register(sub) -> None:
 class TerminalProgress:
     """One self-overwriting status line on stderr."""
 
-    def __init__(self, stream=None):
+    def __init__(self, iterations: int, basins: int, stream=None):
+        self.iterations, self.basins = iterations, basins
         self._stream = stream
         self.last = 0.0
 
@@ -96,8 +97,7 @@ def run(args) -> int:
     t0 = time.time()
     body = body_from_estimates(est, args.height, args.mass) if (args.height or args.mass) else None
     setup = pipeline.prepare(est, body=body)
-    bar = TerminalProgress()
-    bar.iterations, bar.basins = settings.iterations, settings.basin_steps
+    bar = TerminalProgress(settings.iterations, settings.basin_steps)
     print(f"{est.n_frames} frames at {est.fps:g} fps; body {setup.body.height_m:.2f} m, {setup.body.mass_kg:.1f} kg; "
           f"prepared in {time.time() - t0:.1f}s", file=sys.stderr)
     res = pipeline.reconstruct(est, settings=settings, progress=bar, setup=setup)
