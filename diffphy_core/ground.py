@@ -63,47 +63,128 @@ def plane_cost(normal, offset_m, centres, radii, k: int = 20, clip_m: float = 0.
     return cost, g_n, float(np.sum(coef))
 
 
-def _robust_initial_plane(centres, radii, n_prior, k: int = 20, iterations: int = 20, keep_m: float = 0.03,
-                          spread_prior_m: float = 0.03):
-    """Plane through the body's lowest points, its tilt anchored at n_prior where they don't tell.
+def sample_masses_kg(shape: body.BodyShape, samples_per_capsule: int = 16) -> np.ndarray:
+    """(G * samples,) kg: each capsule's share of its body's mass (by volume, as body.body_spec
+    gives it to MuJoCo), spread evenly over the samples of `surface_points`."""
+    vol = np.array([body._capsule_volume(ft, r) for ft, r in zip(shape.capsule_fromto_m, shape.capsule_radius_m)])
+    per_body = np.bincount(shape.capsule_body, weights=vol, minlength=len(shape.body_mass_kg))
+    m = np.asarray(shape.body_mass_kg)[shape.capsule_body] * vol / per_body[shape.capsule_body]
+    return np.repeat(m / samples_per_capsule, samples_per_capsule)
 
-    Starting from n_prior and the low percentile of each frame's lowest point (frames in the air
-    don't count), each frame's k lowest points that lie near the current plane are selected (a band
-    that starts wide, the prior may be tens of degrees off, and narrows to keep_m) and their heights
-    along n_prior regressed on their two horizontal coordinates. A ridge term, as if the points
-    were also spread by spread_prior_m, keeps the slope that the points do not determine at the
-    prior's: contact points of a walk along one line form a narrow strip that fixes the tilt along
-    the walk but barely the tilt about it (a least-variance SVD fit even flips 90 degrees there).
-    When the feet stay flat in one place eq. 1 is zero for any plane through 20 coplanar sole
-    points, pivoted about one sole's line too, so this fit also decides the tilt there."""
+
+def centre_of_mass(centres, masses_kg) -> np.ndarray:
+    """(T, 3) the body's centre of mass from the sample centres (T, P, 3) and their masses (P,)."""
+    return np.einsum("tpc,p->tc", centres, masses_kg) / np.sum(masses_kg)
+
+
+def contact_weights(centres, radii, normal, band_m: float):
+    """Soft contact of every surface point with the plane of normal `normal` through the body's low
+    points: (weights (T, P) in [0, 1], surface points (T, P, 3)).
+
+    The plane's offset puts it at the 20th percentile of the frames' lowest points (frames in the
+    air do not count); a point below it weighs 1, a point z above it exp(-(z / band_m)^2), and
+    nothing beyond 3 band_m: a swing foot or an airborne frame has no say, a sole on the ground
+    counts with all its samples, heel and toe, left and right foot alike."""
+    h = centres @ normal - radii
+    z = h - np.percentile(h.min(1), 20)
+    w = np.where(z < 0, 1.0, np.exp(-(z / band_m) ** 2)) * (z < 3 * band_m)
+    return w, centres - radii[:, None] * normal
+
+
+def _envelope_plane(centres, radii, n_start, n_prior, spread_prior_m: float, per_frame: bool,
+                    band_start_m: float = 0.10, band_m: float = 0.01, iterations: int = 30):
+    """Plane under the body's contact points, its tilt anchored at n_prior where they don't tell.
+
+    Reweighted least squares: the contact weights of the current plane (a band that starts at
+    band_start_m, wide enough for a start tens of degrees off, and narrows to band_m) weight a
+    regression of the contact points' heights along n_prior on their two horizontal coordinates.
+    A ridge term, as if the points were also spread by spread_prior_m, keeps the slopes that the
+    points do not determine at the prior's: a foot planted in one place is a strip of sole, a
+    straight walk a line of footprints. per_frame scales each frame's weights to sum to at most 1,
+    so a flat sole (its 48 samples) outweighs neither a heel strike nor the prior.
+    Returns (unit normal (3,), contact weights (T, P) of the final plane at band_m)."""
     n_prior = n_prior / np.linalg.norm(n_prior)
     e1, e2 = _tangent_basis(n_prior)
-    n = n_prior
+    n = n_start / np.linalg.norm(n_start)
     for i in range(iterations):
-        band = max(keep_m, 0.2 * 0.6 ** i)
-        dist = centres @ n - radii  # (T, P) heights up to the offset
-        d = -np.percentile(dist.min(1), 20)
-        kk = min(k, dist.shape[1])
-        idx = np.argpartition(dist, kk - 1, axis=1)[:, :kk]
-        low = np.take_along_axis(dist, idx, 1)
-        near = low + d < band
-        surf = np.take_along_axis(centres, idx[..., None], 1) - radii[idx][..., None] * n
-        pts = surf[near]  # the surface points under the current normal
-        if pts.shape[0] < 3:
-            break
-        rel = pts - pts.mean(0)
+        w, surf = contact_weights(centres, radii, n, max(band_m, band_start_m * 0.7 ** i))
+        if per_frame:
+            w = w / np.maximum(w.sum(1, keepdims=True), 1.0)
+        keep = w > 1e-8
+        pts, ww = surf[keep], w[keep]
+        rel = pts - (ww[:, None] * pts).sum(0) / ww.sum()
         X = np.stack([rel @ e1, rel @ e2], -1)
-        A = X.T @ X + pts.shape[0] * spread_prior_m ** 2 * np.eye(2)
-        a, b = np.linalg.solve(A, X.T @ (rel @ n_prior))
+        A = (X * ww[:, None]).T @ X + ww.sum() * spread_prior_m ** 2 * np.eye(2)
+        a, b = np.linalg.solve(A, (X * ww[:, None]).T @ (rel @ n_prior))
         n_new = n_prior - a * e1 - b * e2
         n_new /= np.linalg.norm(n_new)
-        settled = band <= keep_m and np.degrees(np.arccos(np.clip(n_new @ n, -1, 1))) < 1e-4
+        settled = max(band_m, band_start_m * 0.7 ** i) <= band_m and _angle_deg(n_new, n) < 1e-4
         n = n_new
         if settled:
             break
-    dist = centres @ n - radii
-    d = -np.percentile(dist.min(1), 20)
-    return n, d
+    return n, contact_weights(centres, radii, n, band_m)[0]
+
+
+def support_up(com_m, surface_points_m, weights) -> np.ndarray:
+    """(3,) mean unit direction, over the frames with ground contact, from the frame's contact
+    centroid (surface points (T, P, 3) weighted by contact (T, P)) to its centre of mass (T, 3).
+
+    A body that keeps its balance keeps its centre of mass above its support: exactly when still,
+    on one foot or two; a walk's centre of mass sways over the stance foot, forwards and back, left
+    and right, and those leans cancel over the steps. Unlike the trunk (`body_up`) this holds for a
+    person bending forwards or sideways. Frames count by their contact (at most 1)."""
+    ws = weights.sum(1)
+    live = ws > 1e-3
+    if not live.any():
+        return None
+    c = np.einsum("tp,tpc->tc", weights[live], surface_points_m[live]) / ws[live, None]
+    v = com_m[live] - c
+    v /= np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+    up = np.einsum("t,tc->c", np.minimum(ws[live], 1.0), v)
+    return up / max(np.linalg.norm(up), 1e-12)
+
+
+def contact_scatter_m(centres, radii, normal) -> float:
+    """How far the frames' lowest points scatter about the plane of normal `normal` (m): the gap
+    between their median and 5th percentile heights over 1.645 (a normal distribution's sigma).
+    Frames in the air only raise the median; millimetres for mocap and clean tracks, centimetres
+    for a monocular estimate whose depth error moves every frame along the camera's rays."""
+    low = (centres @ normal - radii).min(1)
+    return float((np.percentile(low, 50) - np.percentile(low, 5)) / 1.645)
+
+
+def robust_plane_normal(centres, radii, masses_kg, n_prior, contact_spread_m: float = 0.03,
+                        support_sigma_rad: float = 0.08, rounds: int = 20) -> np.ndarray:
+    """(3,) unit normal of the ground under the contact points, balanced against `support_up`.
+
+    First the plane under the contact points with a weak pull towards n_prior (the body's mean up
+    or the camera's). Then, in rounds, the support direction of that plane's contacts becomes the
+    prior, worth contact points spread by support_spread_m in every frame: monocular depth errors
+    move whole frames along the camera's rays, so footprints of different frames disagree in height
+    by centimetres (a still stance foot drifting 14 cm on the Pose2Sim clip's MediaPipe track),
+    while the centre of mass over the support is a within-frame relation those errors leave alone.
+    Much stronger weights make the loop unstable (a tilt moves the contact centroid towards the
+    low end of the sole, which tilts the support direction further)."""
+    com = centre_of_mass(centres, masses_kg)
+    n, w = _envelope_plane(centres, radii, n_prior, n_prior, contact_spread_m, per_frame=False)
+    # the prior is worth what a tilt of support_sigma_rad costs contact points scattered this much
+    # about the first plane; measured once: a scatter re-measured about each round's plane grows
+    # with that plane's error and feeds it
+    spread = max(contact_scatter_m(centres, radii, n), 1e-3) / np.tan(support_sigma_rad)
+    for _ in range(rounds):
+        up = support_up(com, centres - radii[:, None] * n, w)
+        if up is None:
+            break
+        n_new, w = _envelope_plane(centres, radii, n, up, spread, per_frame=True, band_start_m=0.03)
+        moved = _angle_deg(n_new, n)
+        n = n_new
+        if moved < 1e-3:
+            break
+    return n
+
+
+def _angle_deg(a, b) -> float:
+    return float(np.degrees(np.arccos(np.clip(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)), -1.0, 1.0))))
 
 
 def body_up(shape: body.BodyShape, qpos) -> np.ndarray:
@@ -128,14 +209,15 @@ def _tangent_basis(n):
     return e1, np.cross(n, e1)
 
 
-def fit_plane(centres, radii, k: int = 20, clip_m: float = 0.20, up_prior=(0.0, -1.0, 0.0),
-              tilt_prior: float = 1.0):
+def fit_plane(centres, radii, n_init, k: int = 20, clip_m: float = 0.20, tilt_prior: float = 1.0):
     """Minimise eq. 1 over planes. Returns the unit normal (3,) and offset d (m) in the frame of
     the centres. The normal is normalize(n_init + a e1 + b e2) (two tilts) with n_init from
-    `_robust_initial_plane`; tilt_prior * T * (a^2 + b^2) (m^2 per rad^2 and frame) is added to
-    the cost so tilts that the contact points leave free stay where the robust fit put them
-    instead of following the capsule feet's mismatch with the real feet."""
-    n_init, d_init = _robust_initial_plane(centres, radii, np.asarray(up_prior, np.float64), k)
+    `robust_plane_normal`; tilt_prior * T * (a^2 + b^2) (m^2 per rad^2 and frame) is added to
+    the cost so tilts that the k lowest points leave free (they often lie along one sole) stay
+    where the robust fit put them instead of following the capsule feet's mismatch with the real
+    feet; the offset starts at the 20th percentile of the frames' lowest points."""
+    n_init = np.asarray(n_init, np.float64) / np.linalg.norm(n_init)
+    d_init = -np.percentile((centres @ n_init - radii).min(1), 20)
     e1, e2 = _tangent_basis(n_init)
     w_tilt = tilt_prior * centres.shape[0]
 
@@ -188,10 +270,14 @@ def estimate_ground(shape: body.BodyShape, qpos_cam, k: int = 20, clip_m: float 
     up_hint_cam = -y). Minimises, over the plane (unit normal n, offset d), the sum over frames of
     the squared k smallest signed distances of the body's surface to the plane, each clipped at
     clip_m (frames in the air don't pull the plane), by L-BFGS over two tilts and the offset.
-    It starts from a plane fitted through each frame's k lowest points whose tilt, where those
-    points leave it open (a straight walk, feet planted in one spot), stays at the body's mean
-    up direction (`body_up`; the hint instead when the body is more than 45 degrees from it), and
-    a weak tilt prior keeps eq. 1 from trading that tilt for the capsule feet's mismatch.
+    It starts from the plane under the contact points of all frames, both feet and anything else
+    that touches (`robust_plane_normal`): eq. 1's 20 lowest points alone often lie along one
+    sole, and a plane pivoted about that line costs nothing. Where the contact points leave the
+    tilt open or disagree (a foot planted in one spot, a straight walk, monocular depth errors)
+    the direction from the support to the centre of mass decides (`support_up`); a weak tilt
+    prior keeps eq. 1 from trading that tilt for the capsule feet's mismatch. The first plane's
+    pull is the body's mean up direction (`body_up`; the hint instead when the body is more than
+    45 degrees from it).
     The result (see `world_from_plane`): world z up along n with the ground at z = 0, world x the
     optical axis projected onto the ground, origin under the first frame's pelvis.
     """
@@ -209,7 +295,8 @@ def estimate_ground(shape: body.BodyShape, qpos_cam, k: int = 20, clip_m: float 
     # lying or crawling (far from the hint) says nothing about up, so the hint stays then
     prior = up if up @ hint > np.cos(np.radians(45.0)) else hint
     centres, radii = surface_points(shape, q)
-    n, d = fit_plane(centres, radii, k, clip_m, prior)
+    n_init = robust_plane_normal(centres, radii, sample_masses_kg(shape), prior)
+    n, d = fit_plane(centres, radii, n_init, k, clip_m)
     return world_from_plane(n, d, q[0, :3])
 
 
