@@ -203,3 +203,81 @@ def test_shared_mocap_walk_ground():
     W = estimate_ground(shape, solve_ik(shape, lm3, w))
     assert _angle_deg(W[2, :3], W_true[2, :3]) < 2.0
     assert abs(W[2, 3] - W_true[2, 3]) < 0.12
+
+
+def _still_pose(shape, T, rotvec_by_joint):
+    """T identical frames of a pose (joint -> rotation vector) whose lowest capsule point touches
+    z = 0, at the origin facing +x, plus small sway of the free arms so frames differ."""
+    rv = np.zeros((T, 16, 3))
+    for j, v in rotvec_by_joint.items():
+        rv[:, J[j]] = v
+    rv[:, J["l_shoulder"], 1] += 0.05 * np.sin(np.arange(T) / 3.0)
+    jq = quat.exp(rv)
+    root_q = quat.identity((T,))
+    root_p = np.tile([0.0, 0.0, shape.standing_root_height_m], (T, 1))
+    bp, bq, _ = body.forward_kinematics(shape, root_p, root_q, jq)
+    ends = body.capsule_endpoints_world(shape, bp, bq)
+    root_p[:, 2] -= (ends[..., 2] - shape.capsule_radius_m[None, :, None]).min((1, 2))
+    return np.concatenate([root_p, root_q, jq.reshape(T, -1)], -1)
+
+
+def test_standing_still_bent_forward():
+    """Both feet flat on z = 0, the trunk bent 35 degrees forward (the mean trunk direction is no
+    guide to up): the 20 lowest points lie along one sole line, about which eq. 1 alone is free to
+    pivot; both soles together fix the plane."""
+    shape = body.make_body(1.75)
+    qw = _still_pose(shape, 30, {"spine1": (0, 0.25, 0), "spine2": (0, 0.2, 0), "spine3": (0, 0.15, 0)})
+    R_cw, C = _camera(pitch_deg=25.0, roll_deg=6.0, centre=(-3.0, 1.5, 1.6))
+    W = estimate_ground(shape, _to_camera(qw, R_cw, C))
+    assert _angle_deg(W[2, :3], R_cw @ np.array([0.0, 0.0, 1.0])) < 1.0
+    assert abs(W[2, 3] - 1.6) < 0.01
+
+
+def test_standing_on_one_foot():
+    """Balancing on the flat left foot, right thigh raised 80 degrees, trunk leaning sideways: the
+    plane is the one under that sole (its heel and both sole edges), not one pivoted about a sole
+    edge towards the trunk's lean (the old estimate was 16 degrees off). One sole is 7 cm wide,
+    so the support prior keeps a little say: 2 degrees."""
+    shape = body.make_body(1.70)
+    qw = _still_pose(shape, 30, {"r_hip": (0, -1.4, 0), "r_knee": (0, 1.5, 0),
+                                 "spine1": (0.2, 0, 0), "spine2": (0.2, 0, 0)})
+    R_cw, C = _camera(pitch_deg=15.0, roll_deg=-4.0, centre=(-3.5, -1.0, 1.4))
+    W = estimate_ground(shape, _to_camera(qw, R_cw, C))
+    assert _angle_deg(W[2, :3], R_cw @ np.array([0.0, 0.0, 1.0])) < 2.0
+    assert abs(W[2, 3] - 1.4) < 0.01
+
+
+def test_demo_ground_truth_ground():
+    """The built-in demo's clean ground-truth motion (feet planted, a squat, a side step) seen by
+    its camera: the estimated ground is the demo's floor (synth.make_demo's world z = 0)."""
+    import tempfile
+
+    from diffphy_core import synth
+
+    with tempfile.TemporaryDirectory() as d:
+        z = np.load(synth.make_demo(d, seed=0, video=False)["ground_truth"])
+        Twc, qw = z["world_from_camera"], z["qpos_world"]
+    shape = synth.demo_body(synth.load_motion())
+    W = estimate_ground(shape, _to_camera(qw, Twc[:3, :3].T, Twc[:3, 3]))
+    assert _angle_deg(W[2, :3], Twc[2, :3]) < 1.0
+    assert abs(W[2, 3] - Twc[2, 3]) < 0.01
+
+
+def test_centre_of_mass_matches_mujoco():
+    """sample_masses_kg / centre_of_mass against MuJoCo's own whole-body centre of mass of the
+    same body (body.body_spec) in a bent pose."""
+    import mujoco
+
+    from diffphy_core.ground import centre_of_mass, sample_masses_kg
+
+    shape = body.make_body(1.80, 82.0)
+    qw = _still_pose(shape, 1, {"r_hip": (0, -1.0, 0), "l_elbow": (0, -1.2, 0), "spine2": (0.3, 0.2, 0.1)})
+    qw[0, 3:7] = quat.exp(np.array([0.1, -0.2, 0.7]))
+    model = body.body_spec(shape).compile()
+    data = mujoco.MjData(model)
+    data.qpos[:] = qw[0]
+    mujoco.mj_forward(model, data)
+    centres, _ = surface_points(shape, qw)
+    m = sample_masses_kg(shape)
+    assert abs(m.sum() - model.body_subtreemass[1]) < 1e-9
+    np.testing.assert_allclose(centre_of_mass(centres, m)[0], data.subtree_com[1], atol=1e-6)
