@@ -33,6 +33,11 @@ class SimOptions:
     armature: float = 0.01  # kg m^2, stabilises the light distal links at ms steps
     friction: float = 0.8
     contact: str = "all"  # which capsules collide with the world: body.CONTACT_SETS
+    # ---- speed knobs of the MJX rollout (MjxRollout); defaults keep the original behaviour
+    dtype: str = "float64"  # "float32": the rollout runs in single precision (inputs/outputs cast)
+    remat_every: int = 1  # jax.checkpoint a block of this many steps; 0 = no checkpoint (memory grows with S)
+    solver_unroll: bool = False  # write the solver's fixed-trip loops out instead of XLA while ops
+    scan_unroll: int = 1  # steps per trip of the step scan (lax.scan unroll)
 
 
 def build_spec(body: BodyShape, scene: Scene, options: SimOptions):
@@ -85,11 +90,32 @@ def interpolate_knots(knots, steps_per_knot: int):
     return seg.reshape((-1,) + knots.shape[1:])
 
 
+DTYPES = ("float64", "float32")
+
+
+def _cast_floats(tree, dtype):
+    """Cast every floating leaf (JAX or numpy) of a pytree to dtype; others untouched."""
+    import jax
+    import jax.numpy as jnp
+
+    def cast(x):
+        if isinstance(x, np.ndarray) and np.issubdtype(x.dtype, np.floating):
+            return x.astype(dtype)
+        if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.floating):
+            return x.astype(dtype)
+        return x
+
+    return jax.tree_util.tree_map(cast, tree)
+
+
 class MjxRollout:
-    """Jit-able PD rollout on MJX. Build once per (model, dtype); call `rollout` inside jit.
+    """Jit-able PD rollout on MJX. Build once per (model, options); call `rollout` inside jit.
 
     rollout(qpos0 (71,), qvel0 (54,), targets (S, 16, 3)) -> (qpos (S, 71), qvel (S, 54)) after
-    each step. `jax.checkpoint` on the step keeps reverse-mode memory flat in S.
+    each step, in the dtype of qpos0. The scan carries only the state MJX reads from one step to
+    the next (qpos, qvel, qacc_warmstart): every other Data field is recomputed by mjx.step, and a
+    full-Data carry made the backward pass add up cotangents of ~80 dead arrays per step.
+    `jax.checkpoint` on blocks of `options.remat_every` steps keeps reverse-mode memory flat in S.
     """
 
     def __init__(self, model, options: SimOptions, remat: bool = True):
@@ -98,13 +124,20 @@ class MjxRollout:
         from . import mjx_solver
         from mujoco import mjx
 
+        if options.dtype not in DTYPES:
+            raise ValueError(f"SimOptions.dtype: {options.dtype!r} is not one of {DTYPES}")
+        if options.remat_every < 0 or options.scan_unroll < 1:
+            raise ValueError("SimOptions: remat_every must be >= 0 (0 = no checkpoint) and scan_unroll >= 1")
         self.options = options
         self.model = model
         self._iterations = options.solver_iterations
-        mjx_solver.install(options.solver_iterations)
+        mjx_solver.install(options.solver_iterations, options.solver_unroll)
         self.mx = mjx.put_model(model)
+        self._dtype = np.dtype(options.dtype)
+        if self._dtype != np.float64:
+            self.mx = _cast_floats(self.mx, self._dtype)
         self._mjx = mjx
-        self._remat = remat
+        self._remat_every = options.remat_every if remat else 0
         self._jax = jax
 
     def rollout(self, qpos0, qvel0, targets):
@@ -113,21 +146,57 @@ class MjxRollout:
 
         from . import mjx_solver
 
-        mjx_solver.install(self._iterations)  # trip count is read while tracing
-        mx, mjx, kp = self.mx, self._mjx, self.options.kp
+        # trip count / unroll are read while tracing
+        mjx_solver.install(self._iterations, self.options.solver_unroll)
+        mx, mjx, kp, dt = self.mx, self._mjx, self.options.kp, self._dtype
+        out_dtype = jnp.result_type(qpos0)
         d0 = mjx.make_data(mx)
-        d0 = d0.replace(qpos=qpos0, qvel=qvel0)
+        if dt != np.float64:
+            d0 = _cast_floats(d0, dt)
+        zeros6 = jnp.zeros(6, dt)
 
-        def step(d, target):
-            tau = pd_torque(d.qpos[7:].reshape(skeleton.N_JOINTS, 4), target, kp)
-            d = d.replace(qfrc_applied=jnp.concatenate([jnp.zeros(6, tau.dtype), tau]))
+        def step(state, target):
+            qpos, qvel, warm = state
+            tau = pd_torque(qpos[7:].reshape(skeleton.N_JOINTS, 4), target, kp).astype(dt)
+            d = d0.replace(qpos=qpos, qvel=qvel, qacc_warmstart=warm,
+                           qfrc_applied=jnp.concatenate([zeros6, tau]))
             d = mjx.step(mx, d)
-            return d, (d.qpos, d.qvel)
+            new = (d.qpos.astype(dt), d.qvel.astype(dt), d.qacc_warmstart.astype(dt))
+            return new, new[:2]
 
-        if self._remat:
-            step = jax.checkpoint(step)
-        _, (qp, qv) = jax.lax.scan(step, d0, targets)
-        return qp, qv
+        state0 = (qpos0.astype(dt), qvel0.astype(dt), d0.qacc_warmstart)
+        qp, qv = _scan_steps(step, state0, targets.astype(dt), self._remat_every, self.options.scan_unroll)
+        return qp.astype(out_dtype), qv.astype(out_dtype)
+
+
+def _scan_steps(step, state0, xs, remat_every: int, unroll: int):
+    """lax.scan of step over xs' leading axis, with jax.checkpoint around blocks of remat_every
+    steps (0: none). Blocks are an outer scan over an inner one; a remainder of S % k steps runs
+    as a last, shorter block. Returns the stacked per-step outputs."""
+    import jax
+    import jax.numpy as jnp
+
+    S = xs.shape[0]
+    k = remat_every
+    if k == 0:
+        return jax.lax.scan(step, state0, xs, unroll=unroll)[1]
+    if k == 1:
+        return jax.lax.scan(jax.checkpoint(step), state0, xs, unroll=unroll)[1]
+
+    @jax.checkpoint
+    def block(state, xb):
+        return jax.lax.scan(step, state, xb, unroll=unroll)
+
+    nb, rem = divmod(S, k)
+    outs = []
+    state = state0
+    if nb:
+        state, ys = jax.lax.scan(block, state, xs[: nb * k].reshape((nb, k) + xs.shape[1:]))
+        outs.append(jax.tree_util.tree_map(lambda y: y.reshape((nb * k,) + y.shape[2:]), ys))
+    if rem:
+        state, ys = block(state, xs[nb * k:])
+        outs.append(ys)
+    return jax.tree_util.tree_map(lambda *y: jnp.concatenate(y, 0), *outs)
 
 
 # ---------------------------------------------------------------- MuJoCo C replay + kinetics
