@@ -117,6 +117,13 @@ def load(path, n_video_frames: int | None = None) -> KinematicEstimates:
     path = Path(path)
     if not path.exists():
         raise InputError(path, "file not found.", "check the path.")
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if head != b"PK\x03\x04":
+        # np.load takes any non-zip, non-.npy file for a pickle, which would blame the wrong thing
+        what = "empty" if not head else f"not a .npz (zip) archive; it starts with {head!r}"
+        raise InputError(path, f"is {what}.",
+                         "pass a KinematicEstimates .npz, or convert with `diffphy import FORMAT ...`.")
     try:
         with np.load(path, allow_pickle=False) as z:
             raw = {k: z[k] for k in z.files}
@@ -221,6 +228,12 @@ def validate(est: KinematicEstimates, path="<estimates>", n_video_frames: int | 
         raise InputError(path, "no keypoint is detected in any frame (all NaN or confidence 0).",
                          "check that the estimator found the person; re-run detection.", "confidence_2d")
     j = est.joints_3d[np.isfinite(est.joints_3d).all(-1)]
+    if not j.size:
+        # without any 3D joint the IK has nothing to fit: the body would stand still at the
+        # origin and a long reconstruction would run on it
+        raise InputError(path, "no 3D joint is finite in any frame (joints_3d is all NaN).",
+                         "give 3D joints in camera-frame metres, or convert 2D-only keypoints with "
+                         "`diffphy import openpose/coco17`, which lifts them to 3D.", "joints_3d")
     if j.size:
         with np.errstate(all="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN (dropped) frames are expected
