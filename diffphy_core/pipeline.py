@@ -90,10 +90,27 @@ def smoothed_qvel(qpos: np.ndarray, fps: float, sigma_frames: float = 1.5) -> np
     return gaussian_filter1d(v, sigma_frames, axis=0, mode="nearest") if qpos.shape[0] > 2 else v
 
 
+def calibrate_body(shape: body_mod.BodyShape, qpos_cam: np.ndarray, lm3: np.ndarray, w: np.ndarray,
+                   convention: str, rounds: int = 2) -> tuple[body_mod.BodyShape, np.ndarray]:
+    """Fit where this clip's estimator puts the non-joint landmarks and the shoulders and hips, and
+    solve the poses again: each estimator and mocap skeleton places "spine", "thorax", the head
+    points and the hip and shoulder widths differently, and on clean CMU mocap the uncalibrated
+    body fits the joints only to 38 mm (4.6 mm calibrated). Returns (shape, qpos_cam (T, 71))."""
+    pairs = retarget.CALIBRATED_JOINT_PAIRS
+    if convention in retarget.NON_ANATOMICAL_HIPS:
+        pairs = tuple(p for p in pairs if p[0] != "l_hip")
+    for _ in range(rounds):
+        shape = retarget.calibrate_landmarks(shape, qpos_cam, lm3, w)
+        shape = retarget.calibrate_joint_offsets(shape, qpos_cam, lm3, w, pairs=pairs)
+        qpos_cam = retarget.solve_ik(shape, lm3, w, init_qpos=qpos_cam)
+    return shape, qpos_cam
+
+
 def prepare(est: KinematicEstimates, scene: Scene | None = None, body: body_mod.BodyShape | None = None,
-            bad_frames: np.ndarray | None = None) -> Setup:
+            bad_frames: np.ndarray | None = None, calibrate: bool = True) -> Setup:
     """Personalise the body, retarget the 3D estimate, estimate the ground (unless a scene is given)
-    and express the kinematic track in the world frame."""
+    and express the kinematic track in the world frame. calibrate: fit the body's landmarks, hip and
+    shoulder placement to the clip (`calibrate_body`); setup.body is then that fitted body."""
     from . import ground
 
     lm3, lm2, conf = est.landmarks()
@@ -107,6 +124,8 @@ def prepare(est: KinematicEstimates, scene: Scene | None = None, body: body_mod.
         err_alt = np.nanmean(retarget.landmark_error_m(shape, alt, lm3, w), 1)
         better = err_alt < np.nanmean(retarget.landmark_error_m(shape, qpos_cam, lm3, w), 1)
         qpos_cam[better] = alt[better]
+    if calibrate:
+        shape, qpos_cam = calibrate_body(shape, qpos_cam, lm3, w, est.convention)
     if scene is None:
         scene = Scene(world_from_camera=ground.estimate_ground(shape, qpos_cam))
     qpos = ground.qpos_to_world(qpos_cam, scene.world_from_camera)

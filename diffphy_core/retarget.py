@@ -432,3 +432,82 @@ def finite_difference_qvel(qpos, dt_s: float) -> np.ndarray:
     qb = np.concatenate([b[:, 3:7][:, None], b[:, 7:].reshape(T, -1, 4)], 1)
     ang = quat.log(quat.mul(quat.conj(qa), qb)) / span[:, None]
     return np.concatenate([lin, ang.reshape(T, -1)], -1)
+
+
+#: landmarks that are not joint centres: where an estimator puts them ("pelvis" between the hips, "spine", "thorax", the head
+#: points, heels and toes) differs between conventions and skeletons by several centimetres
+CALIBRATED_LANDMARKS = ("pelvis", "spine", "thorax", "nose", "head", "head_top", "l_heel", "r_heel", "l_toe", "r_toe")
+
+
+def calibrate_landmarks(shape: body.BodyShape, qpos: np.ndarray, landmarks, weights,
+                        names=CALIBRATED_LANDMARKS, max_shift_m: float = 0.15) -> body.BodyShape:
+    """Move non-joint landmarks to where this clip's estimator puts them on the body.
+
+    For each named landmark, the offset in its body's frame that best fits the observations over all
+    frames, given the poses qpos (T, 71): the weighted mean of R_b^T (x_obs - p_b) (a linear least
+    squares problem with that closed form), kept within max_shift_m of the default offset. Joint
+    centres are left alone: they define the bones the physics body is built from. Marker calibration
+    as in motion-capture pipelines; the poses should then be solved again with the returned shape.
+    """
+    qpos = np.asarray(qpos, np.float64)
+    lm = np.asarray(landmarks, np.float64)
+    w = np.where(np.isfinite(lm).all(-1), np.asarray(weights, np.float64), 0.0)
+    T = qpos.shape[0]
+    bpos, bquat, _ = body.forward_kinematics(shape, qpos[:, :3], qpos[:, 3:7], qpos[:, 7:].reshape(T, -1, 4))
+    offsets = shape.landmark_offsets_m.copy()
+    for name in names:
+        i = _LM[name]
+        wi = w[:, i]
+        if wi.sum() < 1e-6:
+            continue
+        b = skeleton.LANDMARK_BODY_INDEX[i]
+        local = quat.rotate(quat.conj(bquat[:, b]), np.nan_to_num(lm[:, i]) - bpos[:, b])
+        fit = (wi[:, None] * local).sum(0) / wi.sum()
+        shift = fit - shape.landmark_offsets_m[i]
+        n = np.linalg.norm(shift)
+        offsets[i] = shape.landmark_offsets_m[i] + (shift if n <= max_shift_m else shift * (max_shift_m / n))
+    return dataclasses.replace(shape, landmark_offsets_m=offsets)
+
+
+#: joints whose landmark is the joint centre in every convention but whose placement on the parent
+#: (shoulder and hip width and height) varies between people and skeletons; mirrored pairs
+CALIBRATED_JOINT_PAIRS = (("l_shoulder", "r_shoulder"), ("l_hip", "r_hip"))
+#: conventions whose hip keypoints are not the hip joint centres (they sit higher and wider)
+NON_ANATOMICAL_HIPS = ("coco17", "blazepose33", "body25")
+
+
+def calibrate_joint_offsets(shape: body.BodyShape, qpos: np.ndarray, landmarks, weights,
+                            pairs=CALIBRATED_JOINT_PAIRS, max_shift_m: float = 0.08) -> body.BodyShape:
+    """Place shoulders and hips on their parent where this clip's joints are.
+
+    For a joint whose landmark is its body's origin, the offset in the parent's frame that best fits
+    the observations is the weighted mean of R_parent^T (x_obs - p_parent) over frames. Left and right
+    are fitted together (mirrored in y) so the body stays symmetric; each offset stays within
+    max_shift_m of its current value. Solve the poses again with the returned shape.
+    """
+    qpos = np.asarray(qpos, np.float64)
+    lm = np.asarray(landmarks, np.float64)
+    w = np.where(np.isfinite(lm).all(-1), np.asarray(weights, np.float64), 0.0)
+    T = qpos.shape[0]
+    bpos, bquat, _ = body.forward_kinematics(shape, qpos[:, :3], qpos[:, 3:7], qpos[:, 7:].reshape(T, -1, 4))
+    offsets = shape.offsets_m.copy()
+    mirror = np.array([1.0, -1.0, 1.0])
+    for left, right in pairs:
+        fits, wsum = [], 0.0
+        for name, sign in ((left, np.ones(3)), (right, mirror)):
+            i, b = _LM[name], skeleton.BODIES.index(name)
+            p = skeleton.PARENT_INDEX[b]
+            wi = w[:, i]
+            local = quat.rotate(quat.conj(bquat[:, p]), np.nan_to_num(lm[:, i]) - bpos[:, p])
+            fits.append(sign * (wi[:, None] * local).sum(0))
+            wsum += wi.sum()
+        if wsum < 1e-6:
+            continue
+        fit_left = (fits[0] + fits[1]) / wsum
+        b_left, b_right = skeleton.BODIES.index(left), skeleton.BODIES.index(right)
+        shift = fit_left - shape.offsets_m[b_left]
+        n = np.linalg.norm(shift)
+        shift = shift if n <= max_shift_m else shift * (max_shift_m / n)
+        offsets[b_left] = shape.offsets_m[b_left] + shift
+        offsets[b_right] = shape.offsets_m[b_right] + mirror * shift
+    return dataclasses.replace(shape, offsets_m=offsets)

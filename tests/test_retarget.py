@@ -1,6 +1,8 @@
 """Retargeting: IK recovers known poses from their own landmarks; velocities match MuJoCo's."""
 from __future__ import annotations
 
+import dataclasses
+
 import mujoco
 import numpy as np
 import pytest
@@ -134,3 +136,58 @@ def test_finite_difference_qvel_matches_mujoco():
         ref = np.zeros(model.nv)
         mujoco.mj_differentiatePos(model, ref, (b - a) * dt, qpos[a], qpos[b])
         np.testing.assert_allclose(got[i], ref, atol=1e-9)
+
+
+def test_calibration_recovers_a_skeleton_with_other_landmark_and_joint_placement():
+    """Landmarks made by a body whose spine/thorax/head points sit elsewhere and whose shoulders and
+    hips are wider (as a mocap skeleton's do): starting from the default body, calibration recovers
+    the true offsets to a few mm and the fit error drops to the noise level."""
+    from diffphy_core.pipeline import calibrate_body
+
+    rng = np.random.default_rng(3)
+    default = body.make_body(1.75)
+    truth = dataclasses.replace(default, landmark_offsets_m=default.landmark_offsets_m.copy(),
+                                offsets_m=default.offsets_m.copy())
+    L = {n: i for i, n in enumerate(skeleton.LANDMARKS)}
+    B = {n: i for i, n in enumerate(skeleton.BODIES)}
+    truth.landmark_offsets_m[L["spine"]] += [0.03, 0.0, -0.09]  # a lower, more posterior "spine"
+    truth.landmark_offsets_m[L["thorax"]] += [0.0, 0.0, -0.08]
+    truth.landmark_offsets_m[L["head_top"]] += [0.02, 0.0, -0.06]
+    for side in (1, -1):
+        truth.offsets_m[B["l_shoulder" if side > 0 else "r_shoulder"]] += [0.0, side * 0.03, -0.04]
+        truth.offsets_m[B["l_hip" if side > 0 else "r_hip"]] += [0.01, side * 0.02, 0.0]
+    T = 80
+    root_p, root_q, rv = _random_poses(rng, T, scale=0.35)
+    _, _, lm = body.forward_kinematics(truth, root_p, root_q, quat.exp(rv))
+    lm = lm + rng.normal(scale=0.002, size=lm.shape)
+    w = np.ones((T, skeleton.N_LANDMARKS))
+    q0 = solve_ik(default, lm, w)
+    before = np.nanmean(landmark_error_m(default, q0, lm, w))
+    shape, q1 = calibrate_body(default, q0, lm, w, "diffphy22", rounds=3)
+    after = np.nanmean(landmark_error_m(shape, q1, lm, w))
+    assert before > 0.015, before
+    assert after < 0.006, after
+    # the spine chain's three joints can trade rotation for a landmark's position along it, so the
+    # recovered spine/thorax offsets are not unique; where the landmarks land in the world is
+    _, _, lm_fit = body.forward_kinematics(shape, q1[:, :3], q1[:, 3:7], q1[:, 7:].reshape(T, 16, 4))
+    per_landmark = np.linalg.norm(lm_fit - lm, axis=-1).mean(0)
+    assert np.all(per_landmark < 0.008), dict(zip(skeleton.LANDMARKS, per_landmark.round(4)))
+    for name in ("l_shoulder", "r_shoulder", "l_hip", "r_hip"):  # widths are well determined
+        assert abs(shape.offsets_m[B[name], 1] - truth.offsets_m[B[name], 1]) < 0.005, name
+
+
+def test_calibration_keeps_coco_hips():
+    """COCO-style hip keypoints are not joint centres: calibration must not widen the pelvis to them."""
+    from diffphy_core.pipeline import calibrate_body
+
+    rng = np.random.default_rng(4)
+    default = body.make_body(1.75)
+    T = 30
+    root_p, root_q, rv = _random_poses(rng, T, scale=0.3)
+    _, _, lm = body.forward_kinematics(default, root_p, root_q, quat.exp(rv))
+    L = {n: i for i, n in enumerate(skeleton.LANDMARKS)}
+    lm[:, L["l_hip"]] += 0.05 * (lm[:, L["l_hip"]] - lm[:, L["r_hip"]])  # wider "hips"
+    w = np.ones((T, skeleton.N_LANDMARKS))
+    shape, _ = calibrate_body(default, solve_ik(default, lm, w), lm, w, "coco17")
+    B = {n: i for i, n in enumerate(skeleton.BODIES)}
+    np.testing.assert_array_equal(shape.offsets_m[B["l_hip"]], default.offsets_m[B["l_hip"]])

@@ -30,10 +30,17 @@ VIDEO_FPS = 30.0
 
 
 # ---------------------------------------------------------------- shared helpers
-def add_settings_args(p, window_steps: int = 960, basin_steps: int = 5, iterations: int = 50) -> None:
+def add_settings_args(p, window_steps: int | None = None, basin_steps: int | None = None,
+                      iterations: int | None = None) -> None:
+    """Reconstruction settings of a benchmark: a preset (optimize.PRESETS), each field overridable."""
+    p.add_argument("--preset", choices=("paper", "fast"), default="paper",
+                   help="paper: 1 ms steps, 960-step windows, 5 basins x 50 BFGS iterations; fast: see README")
     p.add_argument("--window-steps", type=int, default=window_steps, help="simulation steps per window (paper: 960)")
     p.add_argument("--basin-steps", type=int, default=basin_steps, help="local searches per window (paper: 5)")
     p.add_argument("--iterations", type=int, default=iterations, help="BFGS iterations per local search (paper: 50)")
+    p.add_argument("--sim-dt", type=float, default=None, help="simulation step (s; paper: 0.001)")
+    p.add_argument("--kp", type=float, default=None, help="PD stiffness (N m / rad; paper: 200)")
+    p.add_argument("--kd", type=float, default=None, help="PD damping (N m s / rad; paper: 5)")
     p.add_argument("--seed", type=int, default=0, help="random seed (basin hopping; noise of the noisy protocol)")
     p.add_argument("--json", type=Path, default=None, help="write the results here")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -51,13 +58,15 @@ def _require(module: str, why: str):
 
 
 def make_settings(args):
-    Settings = _require("diffphy_core.optimize", "the benchmark").Settings
-    for name in ("window_steps", "basin_steps", "iterations"):
-        if getattr(args, name) < 1:
-            raise InputError("<command line>", f"--{name.replace('_', '-')} must be at least 1, found {getattr(args, name)}.",
-                             "pass a positive number.", name)
-    return Settings(window_steps=args.window_steps, basin_steps=args.basin_steps, iterations=args.iterations,
-                    seed=args.seed)
+    optimize = _require("diffphy_core.optimize", "the benchmark")
+    fields = {"window_steps": args.window_steps, "basin_steps": args.basin_steps, "iterations": args.iterations,
+              "sim_dt_s": args.sim_dt, "kp": args.kp, "kd": args.kd}
+    for name, v in fields.items():
+        if v is not None and v <= 0:
+            flag = {"sim_dt_s": "sim-dt"}.get(name, name.replace("_", "-"))
+            raise InputError("<command line>", f"--{flag} must be positive, found {v}.", "pass a positive number.", name)
+    given = {k: v for k, v in fields.items() if v is not None}
+    return dataclasses.replace(optimize.PRESETS[getattr(args, "preset", "paper")], seed=args.seed, **given)
 
 
 def machine_string() -> str:
@@ -198,7 +207,9 @@ def register(bsub) -> None:
     p.add_argument("--protocol", choices=("clean", "noisy"), default="clean",
                    help="clean: the mocap's own 2D/3D as input; noisy: corrupted by synth.corrupt (--seed)")
     p.add_argument("--seconds", type=float, default=2.0, help="length of the clip to reconstruct (s)")
-    p.add_argument("--start-s", type=float, default=0.0, help="start of the clip in the mocap (s)")
+    p.add_argument("--start-s", type=float, default=1.0,
+                   help="start of the clip in the mocap (s); the default skips the first second, where CMU files "
+                        "often hold a glitch (cmu_02_01: the feet jump 6 cm between frames 0 and 1)")
     add_settings_args(p)
     p.set_defaults(func=run)
 
