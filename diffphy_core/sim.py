@@ -33,6 +33,10 @@ class SimOptions:
     armature: float = 0.01  # kg m^2, stabilises the light distal links at ms steps
     friction: float = 0.8
     contact: str = "all"  # which capsules collide with the world: body.CONTACT_SETS
+    # MJX only: keep the max_contacts deepest contact points per step (0 = every capsule-world pair,
+    # two points per capsule). The constraint rows MJX solves scale with it; MuJoCo C ignores it, so
+    # C replays agree while no more than this many points touch at once.
+    max_contacts: int = 0
     # ---- speed knobs of the MJX rollout (MjxRollout); defaults keep the original behaviour
     dtype: str = "float64"  # "float32": the rollout runs in single precision (inputs/outputs cast)
     remat_every: int = 1  # jax.checkpoint a block of this many steps; 0 = no checkpoint (memory grows with S)
@@ -52,6 +56,11 @@ def build_spec(body: BodyShape, scene: Scene, options: SimOptions):
     spec.option.solver = mujoco.mjtSolver.mjSOL_NEWTON
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_EULER
     spec.option.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
+    if options.max_contacts < 0:
+        raise ValueError(f"SimOptions.max_contacts: {options.max_contacts} must be >= 0 (0 = no cap)")
+    if options.max_contacts:
+        # read by MJX's collision driver (top-k deepest of the candidate points)
+        spec.add_numeric(name="max_contact_points", data=[float(options.max_contacts)])
     # the body collides with the world only (contype 1 / conaffinity 0 on capsules): the rest pose
     # overlaps itself and self-collision made steps 4x slower in MJX (DESIGN.md)
     # contact time constant at MuJoCo's stable minimum (2 steps, >= 4 ms): the default 20 ms lets an
@@ -141,7 +150,20 @@ class MjxRollout:
         self._jax = jax
 
     def rollout(self, qpos0, qvel0, targets):
+        import contextlib
+
         import jax
+        import jax.numpy as jnp
+
+        out_dtype = jnp.result_type(qpos0)
+        # float32: trace MJX with x64 off, so that its own constants and fresh arrays are single
+        # precision too (with x64 on, a third of the step's ops were silently promoted to float64)
+        ctx = jax.enable_x64(False) if self._dtype == np.float32 else contextlib.nullcontext()
+        with ctx:
+            qp, qv = self._rollout(qpos0.astype(self._dtype), qvel0.astype(self._dtype), targets.astype(self._dtype))
+        return qp.astype(out_dtype), qv.astype(out_dtype)
+
+    def _rollout(self, qpos0, qvel0, targets):
         import jax.numpy as jnp
 
         from . import mjx_solver
@@ -149,7 +171,6 @@ class MjxRollout:
         # trip count / unroll are read while tracing
         mjx_solver.install(self._iterations, self.options.solver_unroll)
         mx, mjx, kp, dt = self.mx, self._mjx, self.options.kp, self._dtype
-        out_dtype = jnp.result_type(qpos0)
         d0 = mjx.make_data(mx)
         if dt != np.float64:
             d0 = _cast_floats(d0, dt)
@@ -164,9 +185,8 @@ class MjxRollout:
             new = (d.qpos.astype(dt), d.qvel.astype(dt), d.qacc_warmstart.astype(dt))
             return new, new[:2]
 
-        state0 = (qpos0.astype(dt), qvel0.astype(dt), d0.qacc_warmstart)
-        qp, qv = _scan_steps(step, state0, targets.astype(dt), self._remat_every, self.options.scan_unroll)
-        return qp.astype(out_dtype), qv.astype(out_dtype)
+        state0 = (qpos0, qvel0, d0.qacc_warmstart)
+        return _scan_steps(step, state0, targets, self._remat_every, self.options.scan_unroll)
 
 
 def _scan_steps(step, state0, xs, remat_every: int, unroll: int):

@@ -32,15 +32,31 @@ def standing():
     return b, scene, opts, model, q0
 
 
-def test_mjx_matches_mujoco_c(standing):
-    b, scene, opts, model, q0 = standing
-    S = 150
-    t = np.arange(S) * opts.dt_s
+def _swing_targets(S, dt_s):
+    t = np.arange(S) * dt_s
     u = np.zeros((S, 16, 3))
     u[:, 4, 1] = -0.8 * np.sin(2 * np.pi * t)  # left shoulder swings
     u[:, 10, 1] = -0.3 * (1 - np.cos(2 * np.pi * t))  # left hip flexes
-    roll = sim.MjxRollout(model, opts, remat=False)
+    return u
+
+
+#: the lean CPU options (bench speed --lean): single precision, no checkpointing, 12 contact points
+LEAN = dict(dtype="float32", remat_every=0, max_contacts=12)
+
+
+@pytest.mark.parametrize("speed", [{}, LEAN], ids=["stock", "lean"])
+def test_mjx_matches_mujoco_c(standing, speed):
+    import dataclasses
+
+    b, scene, opts, model, q0 = standing
+    S = 150
+    u = _swing_targets(S, opts.dt_s)
+    lean = dataclasses.replace(opts, **speed)
+    # MuJoCo C ignores the contact cap: standing touches the ground with fewer than 12 points, so
+    # the C rollout of the uncapped model is the reference for both
+    roll = sim.MjxRollout(sim.build_model(b, scene, lean), lean, remat=False)
     qp, _ = jax.jit(roll.rollout)(jnp.asarray(q0), jnp.zeros(model.nv), jnp.asarray(u))
+    assert qp.dtype == jnp.float64  # outputs in the dtype of the inputs, whatever the rollout ran in
     qc = _c_rollout(model, q0, np.zeros(model.nv), u, opts.kp)
     err = np.abs(np.asarray(qp) - qc)
     assert err[:, :3].max() < 2e-3, err[:, :3].max()  # root position, m
@@ -138,3 +154,42 @@ def test_gradient_matches_finite_differences(tiny_objective, demo_setup):
         e[i] = h
         fd = (obj.value(x + e, args)[0] - obj.value(x - e, args)[0]) / (2 * h)
         assert abs(fd - g[i]) <= 1e-4 * max(abs(fd), 1e-3 * np.abs(g).max()), (i, fd, g[i])
+
+
+def _rollout_loss(roll, q0, u):
+    qp, qv = roll.rollout(q0, jnp.zeros(54, q0.dtype), u)
+    return jnp.sum(qp[:, :3] ** 2) + jnp.sum(qp[:, 7:] ** 2) + 1e-3 * jnp.sum(qv ** 2)
+
+
+@pytest.mark.parametrize("speed,rtol", [(dict(remat_every=7), 1e-4), (LEAN, 3e-2)],
+                         ids=["remat_blocks", "lean"])
+def test_speed_options_gradient_matches_float64_finite_differences(standing, speed, rtol):
+    """Directional derivative of a 40-step rollout loss (feet on the ground) along a PD-target
+    direction: autodiff with the speed options vs central differences of the stock float64 rollout.
+    40 steps in blocks of 7 leave a 5-step remainder block."""
+    import dataclasses
+
+    b, scene, opts, model, q0 = standing
+    S = 40
+    u = jnp.asarray(_swing_targets(S, opts.dt_s))
+    rng = np.random.default_rng(3)
+    e = np.zeros((S, 16, 3))
+    e[:, [4, 7, 10], :] = rng.normal(size=(S, 3, 3))  # shoulder, spine, hip: keeps the feet down
+    e = jnp.asarray(e)
+    fast = dataclasses.replace(opts, **speed)
+    g = jax.jit(jax.grad(lambda uu: _rollout_loss(sim.MjxRollout(sim.build_model(b, scene, fast), fast), jnp.asarray(q0), uu)))(u)
+    stock = sim.MjxRollout(model, opts)
+    f = jax.jit(lambda uu: _rollout_loss(stock, jnp.asarray(q0), uu))
+    h = 1e-4
+    fd = (float(f(u + h * e)) - float(f(u - h * e))) / (2 * h)
+    ad = float(jnp.sum(g * e))
+    assert np.isfinite(ad) and abs(fd) > 1e-3  # the direction matters for the loss
+    assert abs(ad - fd) <= rtol * abs(fd), (ad, fd)
+
+
+def test_bad_speed_options_name_the_field(standing):
+    b, scene, opts, model, q0 = standing
+    with pytest.raises(ValueError, match="SimOptions.dtype"):
+        sim.MjxRollout(model, sim.SimOptions(dtype="float16"))
+    with pytest.raises(ValueError, match="max_contacts"):
+        sim.build_model(b, scene, sim.SimOptions(max_contacts=-1))

@@ -17,6 +17,9 @@ import numpy as np
 
 PAPER_LOSS_GRAD_S = 5.0
 
+#: the lean CPU options `--lean` applies (sim.SimOptions fields): see the README's Speed section
+LEAN = {"dtype": "float32", "remat_every": 0, "max_contacts": 12}
+
 
 def _median_time(fn, repeats: int) -> float:
     ts = []
@@ -31,10 +34,40 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def _with_sim_options(obj, options):
+    """Point a WindowObjective at other simulation options before its first trace.
+
+    WindowObjective derives its SimOptions from Settings, which has no field for the MJX speed knobs
+    (optimize.py belongs to the optimiser); its loss reads `obj.rollout` when jit traces it, so
+    swapping model and rollout here is enough for the benchmark."""
+    from .. import sim
+
+    obj.options = options
+    obj.model = sim.build_model(obj.setup.body, obj.setup.scene, options)
+    obj.rollout = sim.MjxRollout(obj.model, options)
+    return obj
+
+
+def _timed(fn, repeats: int) -> tuple[float, float]:
+    """(median wall s, median process CPU s) of fn over repeats calls: CPU time is the steadier
+    figure on a shared machine, since waiting for a core is not counted."""
+    wall, cpu = [], []
+    for _ in range(repeats):
+        t, c = time.perf_counter(), time.process_time()
+        fn()
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    return float(np.median(wall)), float(np.median(cpu))
+
+
 def run_speed(window_steps: int = 960, sim_dt_s: float = 0.001, batches=(1, 8, 64, 256), repeats: int = 3,
               demo_seconds: float = 2.0, max_batch_s: float = 120.0, log=print, contact: str = "all",
-              solver_iterations: int = 4, single: bool = True) -> dict:
-    """single=False skips the C floor, MJX forward and one-window timings (batched throughput only)."""
+              solver_iterations: int = 4, single: bool = True, sim_overrides: dict | None = None) -> dict:
+    """single=False skips the C floor, MJX forward and one-window timings (batched throughput only).
+
+    sim_overrides: SimOptions fields (dtype, remat_every, max_contacts, ...) for the measured
+    objective. When given, the objective with the stock options of the same Settings is timed in
+    the same run too ("baseline" in the JSON) and the before/after ratios are printed."""
     import jax
     import jax.numpy as jnp
     import mujoco
@@ -61,6 +94,14 @@ def run_speed(window_steps: int = 960, sim_dt_s: float = 0.001, batches=(1, 8, 6
 
     t = time.perf_counter()
     obj = WindowObjective(setup, settings, plan)
+    base = None
+    if sim_overrides:
+        import dataclasses
+
+        base = obj
+        obj = _with_sim_options(WindowObjective(setup, settings, plan),
+                                dataclasses.replace(base.options, **sim_overrides))
+    out["sim_options"] = dataclasses_asdict(obj.options)
     args = _window_args(setup, plan, 0, setup.kin_qpos_frames[0], setup.kin_qvel_frames[0], True)
     x = np.zeros(obj.n_vars)
     targets = np.asarray(obj.value(x, args)[1][3])  # the per-step PD targets of this window
@@ -81,19 +122,46 @@ def run_speed(window_steps: int = 960, sim_dt_s: float = 0.001, batches=(1, 8, 6
     out["mujoco_c_forward_s"] = _median_time(c_roll, repeats)
     log(f"MuJoCo C forward       {out['mujoco_c_forward_s']:.3f} s")
 
-    roll = jax.jit(obj.rollout.rollout)
     q0, v0, u = jnp.asarray(args[0]), jnp.asarray(args[1]), jnp.asarray(targets)
-    t = time.perf_counter()
-    jax.block_until_ready(roll(q0, v0, u))
-    out["compile_s"]["mjx_forward"] = time.perf_counter() - t
-    out["mjx_forward_s"] = _median_time(lambda: jax.block_until_ready(roll(q0, v0, u)), repeats)
-    log(f"MJX forward            {out['mjx_forward_s']:.3f} s")
-
-    t = time.perf_counter()
-    obj.value_and_grad(x, args)
-    out["compile_s"]["loss_grad"] = time.perf_counter() - t
-    out["loss_grad_s"] = _median_time(lambda: obj.value_and_grad(x, args), repeats)
-    log(f"MJX loss + gradient    {out['loss_grad_s']:.3f} s  (compile {out['compile_s']['loss_grad']:.1f} s)")
+    runs = [("", obj)] + ([("baseline", base)] if base is not None else [])
+    rolls, qpos = {}, {}
+    for tag, o in runs:
+        rolls[tag] = jax.jit(o.rollout.rollout)
+        t = time.perf_counter()
+        qpos[tag] = np.asarray(jax.block_until_ready(rolls[tag](q0, v0, u))[0])
+        out["compile_s"]["mjx_forward" + (f"_{tag}" if tag else "")] = time.perf_counter() - t
+        t = time.perf_counter()
+        o.value_and_grad(x, args)
+        out["compile_s"]["loss_grad" + (f"_{tag}" if tag else "")] = time.perf_counter() - t
+    # interleaved rounds, so that both configurations see the same load from other jobs
+    rec = {tag: {"fwd": [], "lg": []} for tag, _ in runs}
+    for _ in range(repeats):
+        for tag, o in runs:
+            rec[tag]["fwd"].append(_timed(lambda: jax.block_until_ready(rolls[tag](q0, v0, u)), 1))
+            rec[tag]["lg"].append(_timed(lambda: o.value_and_grad(x, args), 1))
+    for tag, _ in runs:
+        fw = np.median(np.array(rec[tag]["fwd"]), 0)
+        lg = np.median(np.array(rec[tag]["lg"]), 0)
+        vals = {"mjx_forward_s": float(fw[0]), "mjx_forward_cpu_s": float(fw[1]),
+                "loss_grad_s": float(lg[0]), "loss_grad_cpu_s": float(lg[1])}
+        if tag:
+            out[tag] = vals
+        else:
+            out.update(vals)
+        name = f"{tag or 'measured':>9}"
+        log(f"{name} MJX forward         {fw[0]:.3f} s wall, {fw[1]:.3f} s CPU")
+        log(f"{name} MJX loss + gradient {lg[0]:.3f} s wall, {lg[1]:.3f} s CPU  "
+            f"({lg[0] / S * 1e3:.2f} ms per step; compile {out['compile_s']['loss_grad' + (f'_{tag}' if tag else '')]:.1f} s)")
+    if base is not None:
+        b = out["baseline"]
+        out["speedup_loss_grad"] = b["loss_grad_s"] / out["loss_grad_s"]
+        out["speedup_loss_grad_cpu"] = b["loss_grad_cpu_s"] / out["loss_grad_cpu_s"]
+        out["speedup_mjx_forward"] = b["mjx_forward_s"] / out["mjx_forward_s"]
+        # same targets and initial state: how far the lean rollout drifts from the stock one
+        out["max_root_pos_diff_vs_baseline_m"] = float(np.abs(qpos[""][:, :3] - qpos["baseline"][:, :3]).max())
+        log(f"before/after on this machine: loss + gradient {out['speedup_loss_grad']:.2f}x faster wall, "
+            f"{out['speedup_loss_grad_cpu']:.2f}x CPU; forward {out['speedup_mjx_forward']:.2f}x; root position "
+            f"within {out['max_root_pos_diff_vs_baseline_m'] * 1e3:.2f} mm of the stock rollout over the window")
 
     _batched(obj, args, out, batches, repeats, max_batch_s, log)
     out["ratio_paper_loss_grad"] = PAPER_LOSS_GRAD_S / out["loss_grad_s"]
@@ -133,6 +201,12 @@ def _batched(obj, args, out, batches, repeats, max_batch_s, log) -> dict:
     return out
 
 
+def dataclasses_asdict(options) -> dict:
+    import dataclasses
+
+    return dataclasses.asdict(options)
+
+
 def register(bsub) -> None:
     p = bsub.add_parser("speed", help="MuJoCo C floor, MJX forward, loss+gradient, batched throughput")
     p.add_argument("--window-steps", type=int, default=960)
@@ -141,14 +215,28 @@ def register(bsub) -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--contact", choices=("all", "lower", "feet"), default="all", help="capsules that collide")
     p.add_argument("--solver-iterations", type=int, default=4)
+    g = p.add_argument_group("MJX speed options (sim.SimOptions); any of them also times the stock "
+                             "options in the same run and prints the before/after ratio")
+    g.add_argument("--dtype", choices=("float64", "float32"), help="precision of the rollout")
+    g.add_argument("--remat-every", type=int, help="steps per jax.checkpoint block (0: none)")
+    g.add_argument("--max-contacts", type=int, help="deepest contact points MJX keeps per step (0: all)")
+    g.add_argument("--ls-iterations", type=int, help="line-search trips per solver iteration")
+    g.add_argument("--solver-unroll", action="store_true", default=None,
+                   help="write the solver loops out instead of XLA while ops")
+    g.add_argument("--lean", action="store_true",
+                   help="the recommended CPU set: " + ", ".join(f"{k}={v}" for k, v in LEAN.items()))
     p.add_argument("--json", type=Path)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     batches = tuple(int(b) for b in args.batches.split(",") if b)
+    over = dict(LEAN) if args.lean else {}
+    for k in ("dtype", "remat_every", "max_contacts", "ls_iterations", "solver_unroll"):
+        if getattr(args, k) is not None:
+            over[k] = getattr(args, k)
     out = run_speed(args.window_steps, args.sim_dt, batches, args.repeats, log=lambda s: print(s, flush=True),
-                    contact=args.contact, solver_iterations=args.solver_iterations)
+                    contact=args.contact, solver_iterations=args.solver_iterations, sim_overrides=over or None)
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2))
         print(f"wrote {args.json}", file=sys.stderr)
