@@ -29,6 +29,7 @@ from .worker import ReconstructWorker, RunRequest
 
 KEYPOINT_RGB = (40, 220, 90)
 REPROJECTED_RGB = (255, 140, 40)
+ALREADY_RUNNING = "a reconstruction is already running (started here or in another tab); wait for it or cancel it first."
 
 
 def _exporters() -> dict:
@@ -308,14 +309,17 @@ class Studio:
 
     # ------------------------------------------------------------ reconstruction
     def _start_run(self, ev) -> None:
+        """The Reconstruct button, from any tab: one run at a time, a second press is refused."""
         if self.worker.running:
-            self.notify(ev.client, "Already running", "a reconstruction is running; cancel it first.", "yellow")
+            self.notify(ev.client, "Already running", ALREADY_RUNNING, "yellow")
             return
         tr = self.tracks
         scene = Scene(world_from_camera=tr.world_from_camera, boxes=list(self.session.edits.boxes))
         req = RunRequest(est=self.session.load_estimates(), scene=scene, body=tr.body,
                          settings=dict(self.session.edits.settings))
-        self.worker.start(req)
+        if not self.worker.start(req):  # another tab's press got there between the check and here
+            self.notify(ev.client, "Already running", ALREADY_RUNNING, "yellow")
+            return
         self.panels.cancel.disabled = False
         self.panels.run.disabled = True
 
