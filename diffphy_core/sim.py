@@ -40,8 +40,6 @@ class SimOptions:
     # ---- speed knobs of the MJX rollout (MjxRollout); defaults keep the original behaviour
     dtype: str = "float64"  # "float32": the rollout runs in single precision (inputs/outputs cast)
     remat_every: int = 1  # jax.checkpoint a block of this many steps; 0 = no checkpoint (memory grows with S)
-    solver_unroll: bool = False  # write the solver's fixed-trip loops out instead of XLA while ops
-    scan_unroll: int = 1  # steps per trip of the step scan (lax.scan unroll)
 
 
 def build_spec(body: BodyShape, scene: Scene, options: SimOptions):
@@ -135,12 +133,12 @@ class MjxRollout:
 
         if options.dtype not in DTYPES:
             raise ValueError(f"SimOptions.dtype: {options.dtype!r} is not one of {DTYPES}")
-        if options.remat_every < 0 or options.scan_unroll < 1:
-            raise ValueError("SimOptions: remat_every must be >= 0 (0 = no checkpoint) and scan_unroll >= 1")
+        if options.remat_every < 0:
+            raise ValueError(f"SimOptions.remat_every: {options.remat_every} must be >= 0 (0 = no checkpoint)")
         self.options = options
         self.model = model
         self._iterations = options.solver_iterations
-        mjx_solver.install(options.solver_iterations, options.solver_unroll)
+        mjx_solver.install(options.solver_iterations)
         self.mx = mjx.put_model(model)
         self._dtype = np.dtype(options.dtype)
         if self._dtype != np.float64:
@@ -168,8 +166,7 @@ class MjxRollout:
 
         from . import mjx_solver
 
-        # trip count / unroll are read while tracing
-        mjx_solver.install(self._iterations, self.options.solver_unroll)
+        mjx_solver.install(self._iterations)  # trip count is read while tracing
         mx, mjx, kp, dt = self.mx, self._mjx, self.options.kp, self._dtype
         d0 = mjx.make_data(mx)
         if dt != np.float64:
@@ -186,10 +183,10 @@ class MjxRollout:
             return new, new[:2]
 
         state0 = (qpos0, qvel0, d0.qacc_warmstart)
-        return _scan_steps(step, state0, targets, self._remat_every, self.options.scan_unroll)
+        return _scan_steps(step, state0, targets, self._remat_every)
 
 
-def _scan_steps(step, state0, xs, remat_every: int, unroll: int):
+def _scan_steps(step, state0, xs, remat_every: int):
     """lax.scan of step over xs' leading axis, with jax.checkpoint around blocks of remat_every
     steps (0: none). Blocks are an outer scan over an inner one; a remainder of S % k steps runs
     as a last, shorter block. Returns the stacked per-step outputs."""
@@ -199,13 +196,13 @@ def _scan_steps(step, state0, xs, remat_every: int, unroll: int):
     S = xs.shape[0]
     k = remat_every
     if k == 0:
-        return jax.lax.scan(step, state0, xs, unroll=unroll)[1]
+        return jax.lax.scan(step, state0, xs)[1]
     if k == 1:
-        return jax.lax.scan(jax.checkpoint(step), state0, xs, unroll=unroll)[1]
+        return jax.lax.scan(jax.checkpoint(step), state0, xs)[1]
 
     @jax.checkpoint
     def block(state, xb):
-        return jax.lax.scan(step, state, xb, unroll=unroll)
+        return jax.lax.scan(step, state, xb)
 
     nb, rem = divmod(S, k)
     outs = []

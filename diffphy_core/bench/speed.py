@@ -221,8 +221,6 @@ def register(bsub) -> None:
     g.add_argument("--remat-every", type=int, help="steps per jax.checkpoint block (0: none)")
     g.add_argument("--max-contacts", type=int, help="deepest contact points MJX keeps per step (0: all)")
     g.add_argument("--ls-iterations", type=int, help="line-search trips per solver iteration")
-    g.add_argument("--solver-unroll", action="store_true", default=None,
-                   help="write the solver loops out instead of XLA while ops")
     g.add_argument("--lean", action="store_true",
                    help="the recommended CPU set: " + ", ".join(f"{k}={v}" for k, v in LEAN.items()))
     p.add_argument("--json", type=Path)
@@ -232,7 +230,7 @@ def register(bsub) -> None:
 def run(args) -> int:
     batches = tuple(int(b) for b in args.batches.split(",") if b)
     over = dict(LEAN) if args.lean else {}
-    for k in ("dtype", "remat_every", "max_contacts", "ls_iterations", "solver_unroll"):
+    for k in ("dtype", "remat_every", "max_contacts", "ls_iterations"):
         if getattr(args, k) is not None:
             over[k] = getattr(args, k)
     out = run_speed(args.window_steps, args.sim_dt, batches, args.repeats, log=lambda s: print(s, flush=True),
