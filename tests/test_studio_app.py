@@ -297,3 +297,55 @@ def test_estimate_button_and_camera_gizmo_set_the_ground(studio_no_browser):
     np.testing.assert_allclose(T[:3, 3], (0.1, -0.2, 1.9))
     np.testing.assert_allclose(T[:3, :3], quat.to_matrix(q), atol=1e-9)
     np.testing.assert_allclose(st.tracks.world_from_camera, T)
+
+
+def _own_non_loopback_ip() -> str | None:
+    """An IPv4 address of this machine other than 127.x (None when it has none)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.connect(("192.0.2.254", 9))  # UDP connect sends nothing: it only picks the route's interface
+            ip = s.getsockname()[0]
+        except OSError:
+            return None
+    return None if ip.startswith("127.") else ip
+
+
+def _accepts(host: str, port: int) -> bool:
+    import socket
+
+    try:
+        socket.create_connection((host, port), timeout=2).close()
+        return True
+    except OSError:
+        return False
+
+
+def test_binds_this_machine_only_by_default_and_warns_when_bound_elsewhere(tmp_path, capsys):
+    clip = make_clip(tmp_path / "clip")
+    p = argparse.ArgumentParser()
+    main.add_arguments(p)
+    base = ["--video", str(clip / "video.mp4"), "--estimates", str(clip / "estimates.npz"),
+            "--project", str(tmp_path / "proj")]
+    args = p.parse_args(base + ["--port", "8488"])
+    assert args.host == "127.0.0.1"
+    server, _, url = main.start(args, verbose=True)
+    try:
+        port = server.get_port()
+        assert _accepts("127.0.0.1", port)
+        ip = _own_non_loopback_ip()
+        if ip is not None:  # another interface of this very machine must not reach it
+            assert not _accepts(ip, port), ip
+        assert "warning" not in capsys.readouterr().err
+    finally:
+        server.stop()
+    for extra, needle in ((["--host", "0.0.0.0"], "without a token"), (["--host", "0.0.0.0", "--token", "t0k"], None)):
+        server, _, url = main.start(p.parse_args(base + ["--port", "8489"] + extra), verbose=True)
+        try:
+            err = capsys.readouterr().err
+            assert "warning: serving on 0.0.0.0" in err, err
+            assert (needle in err) if needle else ("without a token" not in err), err
+        finally:
+            server.stop()
+            auth.require_token(None)
