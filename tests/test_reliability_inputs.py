@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
 from test_importers_bvh import TINY as TINY_BVH  # pytest puts tests/ on sys.path
 from test_studio_app import make_clip
 
@@ -274,3 +275,29 @@ def test_studio_upload_refuses_and_keeps_the_state(case, clip, tmp_path, upload_
         (before[0], before[1], before[2], before[3])
     st.tick()  # the main loop keeps drawing
     st.session.undo()
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(kind=st.sampled_from(["estimates", "video"]), cut=st.floats(0.0, 1.0),
+       flips=st.lists(st.tuples(st.floats(0.0, 1.0), st.integers(1, 255)), max_size=4))
+def test_fuzz_uploads_keep_the_studio_up(kind, cut, flips, clip, upload_studio):
+    """Valid uploads with bytes flipped and the tail cut off: refused (state kept) or, when they
+    still decode, taken as a whole new clip; never another exception, never a half-changed state."""
+    from viser import UploadedFile
+
+    st_ = upload_studio
+    raw = bytearray((clip / ("estimates.npz" if kind == "estimates" else "video.mp4")).read_bytes())
+    for where, xor in flips:
+        raw[min(int(where * len(raw)), len(raw) - 1)] ^= xor
+    data = bytes(raw[: max(1, int(cut * len(raw)))])
+    before = (st_.tracks, st_.session.estimates_name, st_.session.video_name)
+    name = "fuzz.npz" if kind == "estimates" else "fuzz.mp4"
+    try:
+        st_._upload(None, UploadedFile(name, data), kind)
+    except InputError as e:
+        assert "fuzz" in str(e)
+        assert (st_.tracks, st_.session.estimates_name, st_.session.video_name) == before
+    else:
+        assert st_.tracks is not before[0] and st_.tracks.n_frames == N_FRAMES
+    st_.tick()
+
