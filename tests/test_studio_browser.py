@@ -236,14 +236,86 @@ def test_a_bad_upload_is_refused_and_keeps_the_state(studio, page, tmp_path):
     _shot(page, "06b_bad_upload")
 
 
-def test_short_reconstruction_streams_progress(studio, page):
+@pytest.fixture(scope="module")
+def page_b(studio, browser_context):
+    """A second tab on the same studio (same browser, same project); returns (page, its client)."""
+    st, url = studio
+    before = set(st.server.get_clients())
+    pg = browser_context.new_page()
+    pg.goto(url)
+    pg.get_by_text("Video frame").first.wait_for(timeout=60_000)
+    _wait(lambda: set(st.server.get_clients()) - before, 30, "the second tab to connect")
+    (cid,) = set(st.server.get_clients()) - before
+    time.sleep(2.0)
+    return pg, st.server.get_clients()[cid]
+
+
+def test_two_tabs_see_the_same_state(studio, page, page_b):
+    """Edits made in tab A (a box, a bad frame, the ground) show in tab B's fields, and the
+    reverse: both tabs are views of one session."""
     st, _ = studio
-    st.session.set_settings(window_steps=40, basin_steps=1, iterations=2, sim_dt_s=0.005)
+    pb, _ = page_b
+    _tab(page, "Edit")
+    _tab(pb, "Edit")
+    n_undo = len(st.session._undo)
+    # a box added in A is listed in B's box dropdown
+    n = len(st.session.edits.boxes)
+    page.get_by_role("button", name="Add box").click()
+    want = f"{n}: box{n + 1}"
+    _wait(lambda: pb.get_by_label("Box", exact=True).input_value() == want, 15, f"tab B to list {want!r}")
+    # a frame marked bad in A is listed in B
+    st.panels.frame.value = 5
+    _wait(lambda: st.ui.frame == 5, 5, "frame 5")
+    page.get_by_role("button", name="Mark frame bad (B)").click()
+    _wait(lambda: 5 in st.session.edits.bad_frames, 10, "frame 5 to be marked bad")
+    want_bad = panels_ranges(st.session.edits.bad_frames)
+    _wait(lambda: f"Bad frames: {want_bad}" in pb.inner_text("body"), 15, f"tab B to show bad frames {want_bad}")
+    # the ground moved in A (camera x position field) shows in B, and an edit in B shows in A
+    x = round(float(st.tracks.world_from_camera[0, 3]) + 0.3, 2)
+    field = page.get_by_label("Camera position (m)")
+    field.fill(f"{x}")
+    field.press("Enter")
+    _wait(lambda: st.session.edits.world_from_camera is not None
+          and abs(st.session.edits.world_from_camera[0][3] - x) < 1e-9, 15, "the ground edit")
+    _wait(lambda: abs(float(pb.get_by_label("Camera position (m)").input_value()) - x) < 1e-9, 15,
+          "tab B's camera position")
+    hb = pb.get_by_label("Height (m)")
+    hb.fill("1.6")
+    hb.press("Enter")
+    _wait(lambda: abs(st.tracks.body.height_m - 1.6) < 1e-9, 15, "the height set in tab B")
+    _wait(lambda: page.get_by_label("Height (m)").input_value() == "1.6", 15, "tab A's height field")
+    _shot(pb, "06c_tab_b")
+    while len(st.session._undo) > n_undo:  # leave the project as the tests before found it
+        st.session.undo()
+    _wait(lambda: pb.get_by_label("Box", exact=True).input_value() != want, 15, "tab B to drop the undone box")
+
+
+def panels_ranges(frames) -> str:
+    from app import panels
+
+    return panels.frame_ranges(frames)
+
+
+def test_short_reconstruction_streams_progress(studio, page, page_b):
+    st, _ = studio
+    pb, client_b = page_b
+    st.session.set_settings(window_steps=40, overlap_frames=2, basin_steps=1, iterations=2, sim_dt_s=0.005)
     _tab(page, "Reconstruct")
+    _tab(pb, "Reconstruct")
     page.get_by_role("button", name="Reconstruct").first.click()
     _wait(lambda: st.ui.run.running, 10, "the run to start")
-    # a second run cannot start while one runs (the worker refuses it too: test_studio_app)
+    thread = st.worker._thread
+    # a second run cannot start while one runs: the button is disabled in both tabs, and a press
+    # that reaches the server anyway (a tab that had not heard yet) is refused with a message
     _wait(lambda: page.get_by_role("button", name="Reconstruct").first.is_disabled(), 10, "the button to disable")
+    _wait(lambda: pb.get_by_role("button", name="Reconstruct").first.is_disabled(), 10, "tab B's button to disable")
+    from types import SimpleNamespace
+
+    st._start_run(SimpleNamespace(client=client_b))
+    pb.get_by_text("Already running").first.wait_for(timeout=15_000)
+    assert pb.get_by_text("another tab").first.is_visible()
+    assert st.worker._thread is thread and st.ui.run.running  # the first run goes on, alone
+    _shot(pb, "06d_tab_b_refused")
     seen = []
     t0 = time.time()
     while st.ui.run.running and time.time() - t0 < 600:
