@@ -332,16 +332,33 @@ class Studio:
             self.ui.frame_dirty = True
 
     def _on_done(self, result, error) -> None:
-        if result is not None:
+        """Worker thread, after a run: keep the result, and whatever happens let the user run again."""
+        try:
+            if result is not None:
+                saved = self._save_result(result)
+                with self.ui.lock:
+                    self.tracks = core.with_physics(self.tracks, result.qpos_frames, result.landmarks_world, result)
+                    self.ui.frame_dirty = self.ui.plots_dirty = self.ui.scene_dirty = True
+                if saved:
+                    self.notify(None, "Reconstruction", self.ui.run.message, "green")
+            elif error:
+                self.notify(None, "Reconstruction failed", error, "red")
+        finally:
+            self.panels.cancel.disabled = True
+            self.panels.run.disabled = False
+
+    def _save_result(self, result) -> bool:
+        """Write the result into the project; a failed write (disk full, read-only folder) keeps
+        the previous result file and says so instead of killing the worker thread."""
+        try:
             self.session.set_result(result)
+            return True
+        except (OSError, ValueError) as e:
+            self.notify(None, "Result not saved", f"{type(e).__name__}: {e}. It is shown, but the project keeps its "
+                        "previous result: free some space (or fix the folder's permissions) and run again.", "red")
             with self.ui.lock:
-                self.tracks = core.with_physics(self.tracks, result.qpos_frames, result.landmarks_world, result)
-                self.ui.frame_dirty = self.ui.plots_dirty = self.ui.scene_dirty = True
-            self.notify(None, "Reconstruction", self.ui.run.message, "green")
-        elif error:
-            self.notify(None, "Reconstruction failed", error, "red")
-        self.panels.cancel.disabled = True
-        self.panels.run.disabled = False
+                self.ui.run.message = "done, but the result could not be saved: " + str(e)
+            return False
 
     # ------------------------------------------------------------ export / upload
     def _export(self, client, fmt: str) -> None:

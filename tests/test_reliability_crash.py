@@ -122,3 +122,69 @@ def test_sigkill_the_studio_then_restart_restores_edits_and_result(tmp_path, see
         assert label in ("add box", "bad frames")
     finally:
         server.stop()
+
+
+def _stand_in_result(tr, scene, mark: float):
+    """A result whose motion is the kinematic track (the run itself is not under test here)."""
+    from diffphy_core.result import ReconstructionResult
+
+    T = tr.n_frames
+    return ReconstructionResult(
+        fps=tr.est.fps, sim_dt_s=1.0 / tr.est.fps, body=tr.body, scene=scene, intrinsics=np.asarray(tr.est.intrinsics),
+        image_size=tuple(tr.est.image_size), kin_qpos_frames=tr.kin_qpos, qpos_frames=tr.kin_qpos,
+        qpos_steps=tr.kin_qpos, qvel_steps=np.zeros((T, 54)), landmarks_world=tr.kin_landmarks,
+        kin_landmarks_world=tr.kin_landmarks, joint_torques_nm=np.zeros((T, 48)), contact_force_n=np.zeros((T, 1, 3)),
+        contact_cop_m=np.full((T, 1, 3), np.nan), contact_groups=("l_foot",), loss_history=np.array([mark]),
+        bad_frames=np.zeros(T, bool))
+
+
+def test_disk_full_while_saving_a_result_keeps_the_previous_one(tmp_path, monkeypatch):
+    """The result write fails half-way (ENOSPC): the project keeps the previous result file and
+    names it, the user is told, and the studio can run again (the worker thread does not die)."""
+    import errno
+    from types import SimpleNamespace
+
+    import viser
+
+    from app import studio as studio_mod
+    from diffphy_core import pipeline
+    from diffphy_core import result as result_mod
+    from diffphy_core.session import Session
+
+    clip = make_clip(tmp_path / "clip")
+    session = Session.create(tmp_path / "proj", estimates_path=clip / "estimates.npz", video_path=clip / "video.mp4")
+    server = viser.ViserServer(host="127.0.0.1", port=8455, verbose=False)
+    try:
+        st = studio_mod.Studio(server, session, max_upload_bytes=1_000_000)
+        marks = iter([1.0, 2.0, 3.0])
+        monkeypatch.setattr(pipeline, "reconstruct",
+                            lambda est, scene, **kw: _stand_in_result(st.tracks, scene, next(marks)))
+
+        def run():
+            st._start_run(SimpleNamespace(client=None))
+            st.worker.join(60)
+            assert not st.worker.running
+            st.tick()
+
+        run()
+        good = session.result_path.read_bytes()
+        real_savez = result_mod.np.savez_compressed
+
+        def disk_full(file, **arrays):
+            real_savez(file, **arrays)
+            with open(file, "r+b") as f:  # half of it reached the disk
+                f.truncate(len(good) // 2)
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        monkeypatch.setattr(result_mod.np, "savez_compressed", disk_full)
+        run()
+        assert "could not be saved" in st.ui.run.message and "No space left" in st.ui.run.message
+        assert session.result_path.read_bytes() == good  # the previous result, whole
+        reopened = Session.open(session.folder).load_result()
+        assert reopened.loss_history[0] == 1.0
+        assert not st.panels.run.disabled and st.panels.cancel.disabled  # the user can run again
+        monkeypatch.setattr(result_mod.np, "savez_compressed", real_savez)
+        run()  # space freed: the next run is saved
+        assert Session.open(session.folder).load_result().loss_history[0] == 3.0
+    finally:
+        server.stop()
