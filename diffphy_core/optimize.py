@@ -232,15 +232,83 @@ def _window_args(setup, plan: WindowPlan, start: int, base_q0, base_v0, free_ini
             setup.kin_qpos_frames[sl], setup.keypoints_2d[sl], setup.confidence[sl], mask)
 
 
+@dataclasses.dataclass
+class Checkpoint:
+    """The clip's state after its last finished window: enough to go on from the next window.
+
+    fingerprint ties it to one setup, settings and window plan (`run_fingerprint`); arrays as in
+    `optimize`'s result: per-frame qpos (T, 71) / qvel (T, 54) so far and the per-step states and
+    targets of the finished windows."""
+
+    fingerprint: str
+    windows_done: int
+    qpos_frames: np.ndarray
+    state_q: np.ndarray
+    state_v: np.ndarray
+    step_q: np.ndarray
+    step_v: np.ndarray
+    step_u: np.ndarray
+    history: np.ndarray
+
+    def save(self, path) -> None:
+        """Write-then-rename, so a kill mid-write leaves the previous checkpoint intact."""
+        import os
+        from pathlib import Path
+
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "wb") as f:
+            np.savez(f, **{k: np.asarray(v) for k, v in dataclasses.asdict(self).items()})
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+
+    @staticmethod
+    def load(path) -> "Checkpoint":
+        from .errors import InputError
+
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                d = {f.name: z[f.name] for f in dataclasses.fields(Checkpoint)}
+        except (OSError, ValueError, KeyError) as e:
+            raise InputError(str(path), f"not a reconstruction checkpoint ({e}).",
+                             "delete it to start the reconstruction from the beginning.") from None
+        d["fingerprint"], d["windows_done"] = str(d["fingerprint"]), int(d["windows_done"])
+        return Checkpoint(**d)
+
+
+def run_fingerprint(setup, settings: Settings, plan: WindowPlan) -> str:
+    """Hash of everything a window's result depends on (inputs, body, scene, settings but the
+    optimiser mode, plan): a checkpoint resumes only the run that wrote it."""
+    import hashlib
+
+    h = hashlib.sha256()
+    fields = {k: v for k, v in dataclasses.asdict(settings).items() if k != "mode"}
+    h.update(repr((sorted(fields.items()), dataclasses.astuple(plan))).encode())
+    h.update(setup.body.to_json().encode())
+    h.update(setup.scene.to_json().encode())
+    for a in (setup.kin_qpos_frames, setup.kin_qvel_frames, setup.keypoints_2d, setup.confidence,
+              setup.bad_frames, np.asarray(setup.intrinsics)):
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
 def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | None = None,
-             cancel: Callable[[], bool] | None = None, objective: WindowObjective | None = None):
+             cancel: Callable[[], bool] | None = None, objective: WindowObjective | None = None,
+             resume: Checkpoint | None = None, on_window: Callable[[Checkpoint], None] | None = None):
     """Run windowed Basin-BFGS. Returns dict with per-step qpos/qvel/targets, per-frame qpos,
     loss history and whether it was cancelled. Cancel keeps the best result so far (the rest of
-    the clip is then simulated with the kinematic targets)."""
+    the clip is then simulated with the kinematic targets).
+
+    on_window receives a Checkpoint after each finished window; `resume` (one such checkpoint of
+    the same run) skips the windows it holds. Each window draws its basin-hopping perturbations
+    from its own seed, so a resumed run gives exactly the uninterrupted run's result."""
+    from .errors import InputError
+
     T = setup.kin_qpos_frames.shape[0]
     plan = plan_windows(T, setup.fps, settings)
     obj = objective or cached_objective(setup, settings, plan)
-    rng = np.random.default_rng(settings.seed)
+    fingerprint = run_fingerprint(setup, settings, plan) if (resume is not None or on_window is not None) else ""
     n = plan.steps_per_frame
     t0 = time.time()
     qpos_frames = setup.kin_qpos_frames.copy()
@@ -250,8 +318,21 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
     history: list[float] = []
     cancelled = False
     base_q0, base_v0 = setup.kin_qpos_frames[0], setup.kin_qvel_frames[0]
+    first = 0
+    if resume is not None:
+        if resume.fingerprint != fingerprint:
+            raise InputError("checkpoint", "the checkpoint was written by a run with other inputs or settings.",
+                             "run with the same estimates, scene and settings, or start afresh without resuming.")
+        first = resume.windows_done
+        qpos_frames, state_q, state_v = resume.qpos_frames.copy(), resume.state_q.copy(), resume.state_v.copy()
+        step_q, step_v, step_u = [resume.step_q], [resume.step_v], [resume.step_u]
+        history = list(resume.history)
+    stop = plan.starts[first - 1] + plan.frames if first else 0
 
     for wi, start in enumerate(plan.starts):
+        if wi < first:
+            continue
+        rng = np.random.default_rng([settings.seed, wi])
         free = wi == 0
         if wi > 0:
             base_q0, base_v0 = state_q[start], state_v[start]
@@ -327,6 +408,10 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
                               best["f"], best["f"], qpos_frames.copy(), time.time() - t0))
         if cancelled:
             break
+        if on_window is not None:
+            on_window(Checkpoint(fingerprint, wi + 1, qpos_frames.copy(), state_q.copy(), state_v.copy(),
+                                 np.concatenate(step_q), np.concatenate(step_v), np.concatenate(step_u),
+                                 np.asarray(history)))
     return {
         "plan": plan, "options": obj.options, "model": obj.model,
         "qpos_frames": qpos_frames, "qpos_steps": np.concatenate(step_q), "qvel_steps": np.concatenate(step_v),

@@ -158,11 +158,17 @@ def _settle_initial_height(setup: Setup) -> Setup:
 def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_mod.BodyShape | None = None,
                 settings: Settings = Settings(), progress: Callable[[Progress], None] | None = None,
                 cancel: Callable[[], bool] | None = None, setup: Setup | None = None,
-                bad_frames: np.ndarray | None = None, objective=None) -> ReconstructionResult:
+                bad_frames: np.ndarray | None = None, objective=None, checkpoint_path=None,
+                resume: bool = False) -> ReconstructionResult:
     """Physics-based reconstruction of a clip. Cancel keeps the best motion so far.
 
     `objective` (optimize.WindowObjective) reuses a compiled loss for the same body, scene and
-    settings; by default one is taken from the process-wide cache."""
+    settings; by default one is taken from the process-wide cache. checkpoint_path: after each
+    finished window the run's state is written there (sequential mode); resume=True goes on from
+    the checkpoint found there (if any) instead of starting from the first window."""
+    from pathlib import Path
+
+    from .optimize import Checkpoint
     from . import sim
 
     setup = setup or prepare(est, scene, body, bad_frames)
@@ -177,7 +183,11 @@ def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_
 
         out = optimize_parallel(run_setup, settings, progress, cancel)
     elif mode == "sequential":
-        out = optimize(run_setup, settings, progress, cancel, objective)
+        ckpt = None
+        if resume and checkpoint_path is not None and Path(checkpoint_path).exists():
+            ckpt = Checkpoint.load(checkpoint_path)
+        on_window = (lambda c: c.save(checkpoint_path)) if checkpoint_path is not None else None
+        out = optimize(run_setup, settings, progress, cancel, objective, resume=ckpt, on_window=on_window)
     else:
         raise InputError(None, f"unknown optimisation mode {settings.mode!r}.", "use auto, sequential or parallel.", "mode")
     qpos_frames = out["qpos_frames"]

@@ -95,3 +95,37 @@ def test_parallel_mode_batches_windows_and_stays_continuous(demo_setup, demo_est
     step = np.linalg.norm(np.diff(res.qpos_steps[:, :3], axis=0), axis=1)
     assert step.max() < 0.02  # the replay is one continuous simulation
     assert res.qpos_steps.shape[0] == (res.n_frames - 1) * res.settings["steps_per_frame"]
+
+
+class _Killed(Exception):
+    pass
+
+
+def test_resume_from_last_finished_window_equals_the_uninterrupted_run(result, demo_setup, demo_estimates,
+                                                                        tiny_settings, tiny_objective, tmp_path):
+    """A run killed in its second window, resumed from its checkpoint, ends exactly where the
+    uninterrupted run ends; a checkpoint of other settings is refused."""
+    from diffphy_core.optimize import Checkpoint
+
+    full, _ = result
+    est = demo_estimates.slice(0, demo_setup.n_frames)
+    ckpt = tmp_path / "checkpoint.npz"
+
+    def die_in_window_1(p):
+        if p.window == 1 and p.iteration >= 1:
+            raise _Killed()
+
+    with pytest.raises(_Killed):
+        pipeline.reconstruct(est, settings=tiny_settings, setup=demo_setup, objective=tiny_objective,
+                             progress=die_in_window_1, checkpoint_path=ckpt)
+    saved = Checkpoint.load(ckpt)
+    assert saved.windows_done == 1
+    evaluated = []
+    res = pipeline.reconstruct(est, settings=tiny_settings, setup=demo_setup, objective=tiny_objective,
+                               progress=evaluated.append, checkpoint_path=ckpt, resume=True)
+    assert min(p.window for p in evaluated) == 1  # window 0 was not optimised again
+    np.testing.assert_allclose(res.qpos_frames, full.qpos_frames, atol=1e-9)
+    np.testing.assert_allclose(res.qpos_steps, full.qpos_steps, atol=1e-9)
+    with pytest.raises(InputError, match="other inputs or settings"):
+        pipeline.reconstruct(est, settings=dataclasses.replace(tiny_settings, seed=5), setup=demo_setup,
+                             objective=tiny_objective, checkpoint_path=ckpt, resume=True)

@@ -31,6 +31,9 @@ def register(sub) -> None:
     p.add_argument("--seconds", type=float, help="only the first S seconds of the clip")
     p.add_argument("--height", type=float, help="subject height, metres (overrides the estimate)")
     p.add_argument("--mass", type=float, help="subject mass, kg (overrides the estimate)")
+    p.add_argument("--resume", action="store_true",
+                   help="go on from OUT/checkpoint.npz, which a run writes after each finished window "
+                        "(sequential mode), instead of starting from the first window")
     p.set_defaults(func=run)
 
 
@@ -100,9 +103,16 @@ def run(args) -> int:
     bar = TerminalProgress(settings.iterations, settings.basin_steps)
     print(f"{est.n_frames} frames at {est.fps:g} fps; body {setup.body.height_m:.2f} m, {setup.body.mass_kg:.1f} kg; "
           f"prepared in {time.time() - t0:.1f}s", file=sys.stderr)
-    res = pipeline.reconstruct(est, settings=settings, progress=bar, setup=setup)
+    ckpt = out / "checkpoint.npz"
+    if args.resume and ckpt.exists():
+        print(f"resuming from {ckpt}", file=sys.stderr)
+    elif args.resume:
+        print(f"no checkpoint at {ckpt}: starting from the first window", file=sys.stderr)
+    res = pipeline.reconstruct(est, settings=settings, progress=bar, setup=setup, checkpoint_path=ckpt,
+                               resume=args.resume)
     sys.stderr.write("\n")
     res.save(out / "result.npz")
+    ckpt.unlink(missing_ok=True)  # the result holds everything now; a stale checkpoint would mislead --resume
     rep = metrics.report(res, est, ref)
     rep["wall_s"] = time.time() - t0
     (out / "metrics.json").write_text(json.dumps(rep, indent=2))
