@@ -217,8 +217,7 @@ def test_nan_rollouts_never_reach_the_motion_the_result_or_an_export(studio, inj
     assert seen and all(np.all(np.isfinite(q)) for q in seen)  # what the browser was sent
     res = st.tracks.result
     _finite_result(res)
-    # the loss shown is a real (finite) evaluation and no worse than the unmodified start (eval 0)
-    assert np.isfinite(st.ui.run.best_loss)
+    assert np.isfinite(st.ui.run.best_loss)  # the loss shown is one of the finite evaluations
     from diffphy_core.result import ReconstructionResult
 
     _finite_result(ReconstructionResult.load(st.session.result_path))  # what a restart reloads
@@ -254,7 +253,7 @@ def _live(cls) -> int:
 
 #: bounds for the 17 runs after warm-up (why: see the test's docstring)
 RSS_GROWTH_MB = 40.0
-HEAP_GROWTH_MB = 1.0
+HEAP_GROWTH_MB = 0.5
 
 
 def test_memory_stays_flat_over_20_reconstructions(studio):
@@ -264,8 +263,10 @@ def test_memory_stays_flat_over_20_reconstructions(studio):
     - process RSS grows < 40 MB. One recompiled objective (a cache that misses every run) costs
       far more than that (the first run's RSS jump, printed), so does keeping the XLA buffers of each
       run; 40 MB leaves room for allocator noise (0.1 MB over 5 runs when this was written).
-    - the traced Python + NumPy heap grows < 1 MB: one run's result on this clip is about 0.1 MB
-      (printed), so keeping every result (a result history) would add about 2 MB.
+    - the traced Python + NumPy heap grows < 0.5 MB from run 5 to run 20 (tracing starts at run 4:
+      what was allocated before it and freed later is not subtracted, so run 4 is no baseline). One
+      run's result on this clip is about 0.1 MB (printed): keeping every result (a result history)
+      would add about 1.4 MB.
     - at most 2 live ReconstructionResults (the one shown, the previous one being replaced),
       1 cached objective, 1 session listener, no leftover worker threads.
     """
@@ -294,11 +295,11 @@ def test_memory_stays_flat_over_20_reconstructions(studio):
         "joint_torques_nm", "contact_force_n", "contact_cop_m")) / 1e6
     print(f"\nmemory over 20 studio reconstructions: RSS before {rss0:.0f} MB, after run 1 {rss[0]:.0f} MB, "
           f"after run 3 {rss[2]:.1f} MB, after run 20 {rss[-1]:.1f} MB (growth {rss[-1] - rss[2]:+.1f} MB); "
-          f"traced heap after run 4 {heap[3]:.2f} MB, after run 20 {heap[-1]:.2f} MB "
-          f"(growth {heap[-1] - heap[3]:+.3f} MB); one result {result_mb:.3f} MB; "
+          f"traced heap after run 5 {heap[4]:.2f} MB, after run 20 {heap[-1]:.2f} MB "
+          f"(growth {heap[-1] - heap[4]:+.3f} MB); one result {result_mb:.3f} MB; "
           f"run times {np.round(times, 1).tolist()} s")
     assert rss[-1] - rss[2] < RSS_GROWTH_MB, rss
-    assert heap[-1] - heap[3] < HEAP_GROWTH_MB, heap
+    assert heap[-1] - heap[4] < HEAP_GROWTH_MB, heap
     assert _live(ReconstructionResult) <= 2
     assert _live(Tracks) <= 3  # shown + the streamed copy being replaced + the main loop's
     assert len(optimize._OBJECTIVES) == 1 and len(st.session.listeners) == 1
