@@ -40,7 +40,8 @@ def _swing_targets(S, dt_s):
     return u
 
 
-#: the lean CPU options (bench speed --lean): single precision, no checkpointing, 12 contact points
+#: every speed option away from its default at once: single precision, no checkpointing, a cap of
+#: 12 contact points
 LEAN = dict(dtype="float32", remat_every=0, max_contacts=12)
 
 

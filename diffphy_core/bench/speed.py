@@ -62,7 +62,8 @@ def _timed(fn, repeats: int) -> tuple[float, float]:
 
 def run_speed(window_steps: int = 960, sim_dt_s: float = 0.001, batches=(1, 8, 64, 256), repeats: int = 3,
               demo_seconds: float = 2.0, max_batch_s: float = 120.0, log=print, contact: str = "all",
-              solver_iterations: int = 4, single: bool = True, sim_overrides: dict | None = None) -> dict:
+              solver_iterations: int = 4, single: bool = True, sim_overrides: dict | None = None,
+              step_accuracy_dts=()) -> dict:
     """single=False skips the C floor, MJX forward and one-window timings (batched throughput only).
 
     sim_overrides: SimOptions fields (dtype, remat_every, max_contacts, ...) for the measured
@@ -117,6 +118,8 @@ def run_speed(window_steps: int = 960, sim_dt_s: float = 0.001, batches=(1, 8, 6
             d.qfrc_applied[6:] = sim.pd_torque(d.qpos[7:].reshape(16, 4), u, settings.kp)
             mujoco.mj_step(m, d)
 
+    if step_accuracy_dts:
+        out["step_size_accuracy"] = step_size_accuracy(setup, plan, args, obj.options, step_accuracy_dts, log)
     if not single:
         return _batched(obj, args, out, batches, repeats, max_batch_s, log)
     out["mujoco_c_forward_s"] = _median_time(c_roll, repeats)
@@ -201,6 +204,42 @@ def _batched(obj, args, out, batches, repeats, max_batch_s, log) -> dict:
     return out
 
 
+def step_size_accuracy(setup, plan, args, options, dts_s, log=print) -> dict:
+    """Tracking accuracy of coarser steps: the window's kinematic PD targets (knots at the frames,
+    interpolated to the steps) rolled out from the same state at each step size, against the
+    rollout at the plan's own step. Returns dt (ms, as a string) -> max root position error (m)
+    and max joint rotation error (rad) over the window's frames."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from .. import quat, sim
+
+    fps = 1.0 / (plan.dt_s * plan.steps_per_frame)
+    F = plan.frames
+    knots = quat.log(np.asarray(setup.kin_qpos_frames[: F + 1, 7:]).reshape(F + 1, 16, 4))
+    q0, v0 = jnp.asarray(args[0]), jnp.asarray(args[1])
+
+    def frames_at(n):
+        opts = dataclasses.replace(options, dt_s=1.0 / (fps * n))
+        roll = sim.MjxRollout(sim.build_model(setup.body, setup.scene, opts), opts)
+        qp, _ = jax.jit(roll.rollout)(q0, v0, jnp.asarray(sim.interpolate_knots(knots, n)))
+        return np.asarray(qp)[n - 1:: n]
+
+    ref = frames_at(plan.steps_per_frame)
+    out = {}
+    for dt in dts_s:
+        n = max(1, int(round(1.0 / (fps * dt))))
+        q = frames_at(n)
+        root = float(np.abs(q[:, :3] - ref[:, :3]).max())
+        ang = float(quat.geodesic(q[:, 3:].reshape(F, 17, 4), ref[:, 3:].reshape(F, 17, 4)).max())
+        out[f"{1e3 / (fps * n):.3f}"] = {"max_root_pos_err_m": root, "max_rotation_err_rad": ang}
+        log(f"step {1e3 / (fps * n):.2f} ms ({F * n} steps): root within {root * 1e3:.1f} mm, rotations within "
+            f"{np.degrees(ang):.1f} deg of the {plan.dt_s * 1e3:.2f} ms rollout of the same PD targets")
+    return out
+
+
 def dataclasses_asdict(options) -> dict:
     import dataclasses
 
@@ -223,6 +262,8 @@ def register(bsub) -> None:
     g.add_argument("--ls-iterations", type=int, help="line-search trips per solver iteration")
     g.add_argument("--lean", action="store_true",
                    help="the recommended CPU set: " + ", ".join(f"{k}={v}" for k, v in LEAN.items()))
+    p.add_argument("--step-accuracy", default="", metavar="DTS",
+                   help="comma-separated coarser steps (s), e.g. 0.002,0.005: tracking error of each vs --sim-dt")
     p.add_argument("--json", type=Path)
     p.set_defaults(func=run)
 
@@ -234,7 +275,8 @@ def run(args) -> int:
         if getattr(args, k) is not None:
             over[k] = getattr(args, k)
     out = run_speed(args.window_steps, args.sim_dt, batches, args.repeats, log=lambda s: print(s, flush=True),
-                    contact=args.contact, solver_iterations=args.solver_iterations, sim_overrides=over or None)
+                    contact=args.contact, solver_iterations=args.solver_iterations, sim_overrides=over or None,
+                    step_accuracy_dts=tuple(float(v) for v in args.step_accuracy.split(",") if v))
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2))
         print(f"wrote {args.json}", file=sys.stderr)
