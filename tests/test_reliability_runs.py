@@ -127,8 +127,9 @@ def inject(monkeypatch):
     return install
 
 
-def _streamed(st) -> list:
-    """Record every motion the worker streams to the view during the next runs."""
+def _streamed(st, monkeypatch) -> list:
+    """Record every motion the worker streams to the view during this test's runs (the spy goes
+    when the test ends: left in place it would itself be a leak the memory test finds)."""
     seen = []
     real = st._on_best
 
@@ -136,7 +137,7 @@ def _streamed(st) -> list:
         seen.append(np.array(qpos))
         real(qpos)
 
-    st.worker._on_best = spy
+    monkeypatch.setattr(st.worker, "_on_best", spy)
     return seen
 
 
@@ -202,10 +203,10 @@ def _export_is_finite(res, out: Path) -> int:
     return n
 
 
-def test_nan_rollouts_never_reach_the_motion_the_result_or_an_export(studio, inject, tmp_path):
+def test_nan_rollouts_never_reach_the_motion_the_result_or_an_export(studio, inject, tmp_path, monkeypatch):
     st = studio
     made = inject(lambda i: "nan" if i % 2 == 1 else ("inf_grad" if i % 5 == 4 else None))
-    seen = _streamed(st)
+    seen = _streamed(st, monkeypatch)
     _run(st)
     obj = made["obj"]
     FAULTS["NaN/inf evaluations in a run that recovers"] = obj.injected
@@ -253,7 +254,7 @@ def _live(cls) -> int:
 
 #: bounds for the 17 runs after warm-up (why: see the test's docstring)
 RSS_GROWTH_MB = 40.0
-HEAP_GROWTH_MB = 0.5
+HEAP_GROWTH_MB = 0.2
 
 
 def test_memory_stays_flat_over_20_reconstructions(studio):
@@ -263,10 +264,11 @@ def test_memory_stays_flat_over_20_reconstructions(studio):
     - process RSS grows < 40 MB. One recompiled objective (a cache that misses every run) costs
       far more than that (the first run's RSS jump, printed), so does keeping the XLA buffers of each
       run; 40 MB leaves room for allocator noise (0.1 MB over 5 runs when this was written).
-    - the traced Python + NumPy heap grows < 0.5 MB from run 5 to run 20 (tracing starts at run 4:
-      what was allocated before it and freed later is not subtracted, so run 4 is no baseline). One
-      run's result on this clip is about 0.1 MB (printed): keeping every result (a result history)
-      would add about 1.4 MB.
+    - the traced Python + NumPy heap grows < 0.2 MB from run 5 to run 20 (tracing starts at run 4:
+      what was allocated before it and freed later is not subtracted, so run 4 is no baseline).
+      Measured without a leak: 0.03 MB. Keeping every result (0.09 MB each, printed) would add
+      1.4 MB; keeping every streamed motion (4.5 kB, 6 per run) 0.4 MB: a spy that did the latter
+      grew it by 0.48 MB when this was written.
     - at most 2 live ReconstructionResults (the one shown, the previous one being replaced),
       1 cached objective, 1 session listener, no leftover worker threads.
     """
