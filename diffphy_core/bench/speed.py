@@ -17,8 +17,10 @@ import numpy as np
 
 PAPER_LOSS_GRAD_S = 5.0
 
-#: the lean CPU options `--lean` applies (sim.SimOptions fields): see the README's Speed section
-LEAN = {"dtype": "float32", "remat_every": 0, "max_contacts": 12}
+#: the CPU options `--lean` applies (sim.SimOptions fields). Measured on the 2-core dev CPU (README,
+#: Speed): a cap of 12 contact points cut loss + gradient by ~1.25x with the rollout unchanged while
+#: fewer points touch; float32 gave nothing on XLA's CPU backend (0.95x) and is left off.
+LEAN = {"max_contacts": 12}
 
 
 def _median_time(fn, repeats: int) -> float:
