@@ -98,4 +98,6 @@ class ReconstructWorker:
             else:
                 self.status.message = (("cancelled, kept the best so far" if cancelled else "done")
                                        + f" in {time.time() - t0:.1f} s")
+                if result is not None and result.settings.get("stopped"):
+                    self.status.message += "; " + result.settings["stopped"]
         self._on_done(result, error)

@@ -3,14 +3,15 @@
 Each window covers F frames (window_steps rounded to whole frames). Variables per window:
   - PD-target offsets at every video frame (F+1 knots x 16 joints x 3, radians) from the kinematic
     joint rotations; linearly interpolated to the simulation steps between frames. One knot per
-    frame instead of per step keeps BFGS's dense inverse Hessian small (48 (F+1) + 108 variables
+    frame instead of per step keeps BFGS's curvature pairs small (48 (F+1) + 108 variables
     instead of 48 S) while the targets stay far smoother than the PD response time.
   - initial-state offsets: root position (3, m), root and joint rotations (3 + 48, rad), and
     velocities (54) from the kinematic pose and its finite-difference velocity.
 Windows run in order; window k > 0 starts from the simulated state of window k-1 at its first frame
 (its initial state is not a variable), so the stitched motion is one continuous simulation with
 no seam. Overlapping windows give each window a look-ahead past the join.
-Local search: scipy BFGS; global: basin hopping with the Metropolis criterion (own loop, so progress
+Local search: BFGS with a backtracking line search (`bfgs_armijo`; scipy's Wolfe search stalls on the
+contact kinks); global: basin hopping with the Metropolis criterion (own loop, so progress
 and cancel reach every evaluation).
 """
 from __future__ import annotations
@@ -178,22 +179,75 @@ class WindowObjective:
         return float(f), aux
 
 
-def local_search(fun, x_start, settings: Settings, callback, counters: dict, basin_best: dict,
-                 method: str = "BFGS"):
-    """One basin's local search: scipy BFGS (L-BFGS-B for very large problems) from x_start.
-    A stalled line search ends it at the best point the basin evaluated. Returns (x, f)."""
-    from scipy.optimize import minimize
+def bfgs_armijo(fun, x0: np.ndarray, max_iter: int, callback=None, first_step: float = 0.05,
+                shrink: float = 0.3, max_tries: int = 6, c1: float = 1e-4):
+    """BFGS with a backtracking (Armijo) line search, in the limited-memory two-loop form with every
+    pair of the search kept (so it is BFGS with H0 = (s.y / y.y) I, at O(n k) memory).
 
+    fun(x) -> (f, g). The first step moves the largest variable by `first_step` along -g; later
+    steps try the quasi-Newton step 1 and shrink it until f falls by c1 * alpha * g.d. Pairs with
+    s.y <= 0 (a contact kink) are not stored. Why not scipy's BFGS: its Wolfe line search also asks
+    for a curvature condition that the contact objective's kinks rarely meet, and on 1 s of mocap it
+    spent 20 evaluations on one step without accepting any (2-core CPU, about 5 minutes).
+    Returns (x, f) of the last accepted point; stops after max_iter steps or when no step of
+    max_tries lowers f."""
+    x = np.array(x0, np.float64)
+    f, g = fun(x)
+    S: list[np.ndarray] = []
+    Y: list[np.ndarray] = []
+    for _ in range(max_iter):
+        if not S:
+            gmax = float(np.max(np.abs(g)))
+            if not np.isfinite(gmax) or gmax == 0.0:
+                break
+            d = -g * (first_step / gmax)
+        else:
+            q = g.copy()
+            alphas = []
+            for s_, y_ in zip(reversed(S), reversed(Y)):
+                a = (s_ @ q) / (y_ @ s_)
+                alphas.append(a)
+                q -= a * y_
+            q *= (S[-1] @ Y[-1]) / (Y[-1] @ Y[-1])
+            for (s_, y_), a in zip(zip(S, Y), reversed(alphas)):
+                q += (a - (y_ @ q) / (y_ @ s_)) * s_
+            d = -q
+        gd = float(g @ d)
+        if not gd < 0:  # not a descent direction: forget the curvature pairs, go down the gradient
+            S, Y = [], []
+            continue
+        step = 1.0
+        for _ in range(max_tries):
+            x_new = x + step * d
+            f_new, g_new = fun(x_new)
+            if f_new <= f + c1 * step * gd:
+                break
+            step *= shrink
+        else:
+            break
+        s_, y_ = x_new - x, g_new - g
+        if s_ @ y_ > 1e-12 * (np.linalg.norm(s_) * np.linalg.norm(y_) + 1e-300):
+            S.append(s_)
+            Y.append(y_)
+        x, f, g = x_new, f_new, g_new
+        if callback is not None:
+            callback(x)
+    return x, float(f)
+
+
+def local_search(fun, x_start, settings: Settings, callback, counters: dict, basin_best: dict):
+    """One basin's local search: `bfgs_armijo` from x_start for settings.iterations steps. A search
+    that spends max_line_search_evals evaluations without a step ends at the best point the basin
+    evaluated. Returns (x, f)."""
     counters["since_iter"] = 0
     basin_best.update(f=math.inf, x=x_start)
-    opts = {"maxiter": settings.iterations}
-    if method == "BFGS":
-        opts["gtol"] = 1e-9
     try:
-        r = minimize(fun, x_start, jac=True, method=method, callback=callback, options=opts)
-        return r.x, float(r.fun)
+        x, f = bfgs_armijo(fun, x_start, settings.iterations, callback)
     except _LineSearchStalled:
         return basin_best["x"], basin_best["f"]
+    if basin_best["f"] < f:  # a rejected trial point that was better than the last accepted one
+        return basin_best["x"], basin_best["f"]
+    return x, f
 
 
 def metropolis_accept(f_new: float, f_cur: float, settings: Settings, rng: np.random.Generator) -> bool:
@@ -316,7 +370,7 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
     state_v = np.zeros((T, 54))
     step_q, step_v, step_u = [], [], []
     history: list[float] = []
-    cancelled = False
+    cancelled = nonfinite = False
     base_q0, base_v0 = setup.kin_qpos_frames[0], setup.kin_qvel_frames[0]
     first = 0
     if resume is not None:
@@ -392,6 +446,11 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
         if best["aux"] is None:  # cancelled before the first evaluation: simulate the start point
             f, aux = obj.value(np.zeros(obj.n_vars), args)
             best.update(f=f, aux=aux)
+        if not np.isfinite(best["f"]):
+            # every point of this window simulated to NaN/inf: keep the finished windows (the rest of
+            # the clip stays kinematic, as after a cancel) and say so, rather than go on from NaN
+            nonfinite = True
+            break
         qf, vf, _, u, q_before, v_before = (np.asarray(a) if not isinstance(a, dict) else a for a in best["aux"])
         # keep this window up to the next window's start (or to its end for the last one)
         stop = plan.starts[wi + 1] if wi + 1 < len(plan.starts) and not cancelled else start + plan.frames
@@ -414,8 +473,11 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
                                  np.asarray(history)))
     return {
         "plan": plan, "options": obj.options, "model": obj.model,
-        "qpos_frames": qpos_frames, "qpos_steps": np.concatenate(step_q), "qvel_steps": np.concatenate(step_v),
-        "targets_steps": np.concatenate(step_u), "loss_history": np.asarray(history), "cancelled": cancelled,
-        "frames_done": stop + 1,
+        "qpos_frames": qpos_frames,
+        "qpos_steps": np.concatenate(step_q) if step_q else np.zeros((0, 71)),
+        "qvel_steps": np.concatenate(step_v) if step_v else np.zeros((0, 54)),
+        "targets_steps": np.concatenate(step_u) if step_u else np.zeros((0, 16, 3)),
+        "loss_history": np.asarray(history), "cancelled": cancelled, "nonfinite": nonfinite,
+        "frames_done": stop + 1 if step_q else 0,
     }
 

@@ -106,7 +106,6 @@ def optimize_parallel(setup, settings: Settings, progress: Callable[[Progress], 
         counters["since_iter"] = 0
         hist.append(best["f"])
 
-    method = "BFGS" if W * n <= 6000 else "L-BFGS-B"  # dense inverse Hessian beyond that is GBs
     x_cur, f_cur = np.zeros(W * n), math.inf
     cancelled = False
     try:
@@ -115,7 +114,7 @@ def optimize_parallel(setup, settings: Settings, progress: Callable[[Progress], 
             x0 = x_cur.copy()
             if b:
                 x0.reshape(W, n)[:, : obj.n_knot] += rng.normal(0, settings.basin_stepsize_rad, (W, obj.n_knot))
-            x_new, f_new = local_search(fun, x0, settings, cb, counters, basin_best, method)
+            x_new, f_new = local_search(fun, x0, settings, cb, counters, basin_best)
             if metropolis_accept(f_new, f_cur, settings, rng):
                 x_cur, f_cur = x_new, f_new
     except Cancelled:

@@ -191,6 +191,13 @@ def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_
     else:
         raise InputError(None, f"unknown optimisation mode {settings.mode!r}.", "use auto, sequential or parallel.", "mode")
     qpos_frames = out["qpos_frames"]
+    stopped = ""
+    if out.get("nonfinite"):
+        if out["frames_done"] == 0:
+            raise NumericalError("every simulation of the first window was non-finite; try a smaller sim step "
+                                 "or check the estimates")
+        stopped = (f"stopped at frame {out['frames_done'] - 1}: every simulation of the next window was "
+                   "non-finite; the frames after it are the kinematic input")
     if not np.all(np.isfinite(qpos_frames)):
         raise NumericalError("the simulation produced non-finite poses in every attempt; try a smaller sim step")
     _, _, lm = body_mod.forward_kinematics(setup.body, qpos_frames[:, :3], qpos_frames[:, 3:7],
@@ -207,5 +214,6 @@ def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_
         contact_groups=sim.contact_groups(model, setup.scene), loss_history=out["loss_history"],
         bad_frames=setup.bad_frames,
         settings={**dataclasses.asdict(settings), "cancelled": out["cancelled"], "frames_done": out["frames_done"],
+                  "stopped": stopped,
                   "steps_per_frame": plan.steps_per_frame, "window_frames": plan.frames,
                   "window_starts": plan.starts})

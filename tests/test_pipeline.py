@@ -129,3 +129,44 @@ def test_resume_from_last_finished_window_equals_the_uninterrupted_run(result, d
     with pytest.raises(InputError, match="other inputs or settings"):
         pipeline.reconstruct(est, settings=dataclasses.replace(tiny_settings, seed=5), setup=demo_setup,
                              objective=tiny_objective, checkpoint_path=ckpt, resume=True)
+
+
+class _NaNAfterFirstWindow:
+    """The compiled objective, except that every window after the first simulates to NaN."""
+
+    def __init__(self, obj):
+        self._obj = obj
+
+    def __getattr__(self, name):
+        return getattr(self._obj, name)
+
+    def _poison(self, args):
+        return float(args[2]) == 0.0  # free_init is 1 only in the first window
+
+    def value_and_grad(self, x, args):
+        f, g, aux = self._obj.value_and_grad(x, args)
+        if self._poison(args):
+            return float("nan"), np.full_like(g, np.nan), tuple(
+                a if isinstance(a, dict) else np.full(np.shape(a), np.nan) for a in aux)
+        return f, g, aux
+
+    def value(self, x, args):
+        f, aux = self._obj.value(x, args)
+        if self._poison(args):
+            return float("nan"), tuple(a if isinstance(a, dict) else np.full(np.shape(a), np.nan) for a in aux)
+        return f, aux
+
+
+def test_a_window_that_only_simulates_to_nan_stops_the_run_and_keeps_the_finished_windows(
+        demo_setup, demo_estimates, tiny_settings, tiny_objective):
+    from diffphy_core.optimize import plan_windows
+
+    res = pipeline.reconstruct(demo_estimates.slice(0, demo_setup.n_frames), settings=tiny_settings,
+                               setup=demo_setup, objective=_NaNAfterFirstWindow(tiny_objective))
+    plan = plan_windows(demo_setup.n_frames, demo_setup.fps, tiny_settings)
+    done = res.settings["frames_done"]
+    assert done == plan.starts[1] + 1
+    assert "non-finite" in res.settings["stopped"]
+    assert np.isfinite(res.qpos_frames).all() and np.isfinite(res.qpos_steps).all()
+    assert res.qpos_steps.shape[0] == plan.starts[1] * plan.steps_per_frame
+    np.testing.assert_array_equal(res.qpos_frames[done:], pipeline._settle_initial_height(demo_setup).kin_qpos_frames[done:])

@@ -41,6 +41,8 @@ def add_settings_args(p, window_steps: int | None = None, basin_steps: int | Non
     p.add_argument("--sim-dt", type=float, default=None, help="simulation step (s; paper: 0.001)")
     p.add_argument("--kp", type=float, default=None, help="PD stiffness (N m / rad; paper: 200)")
     p.add_argument("--kd", type=float, default=None, help="PD damping (N m s / rad; paper: 5)")
+    p.add_argument("--mode", choices=("auto", "sequential", "parallel"), default="auto",
+                   help="windows in order, or all batched (auto: batched on a GPU)")
     p.add_argument("--seed", type=int, default=0, help="random seed (basin hopping; noise of the noisy protocol)")
     p.add_argument("--json", type=Path, default=None, help="write the results here")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -66,7 +68,8 @@ def make_settings(args):
             flag = {"sim_dt_s": "sim-dt"}.get(name, name.replace("_", "-"))
             raise InputError("<command line>", f"--{flag} must be positive, found {v}.", "pass a positive number.", name)
     given = {k: v for k, v in fields.items() if v is not None}
-    return dataclasses.replace(optimize.PRESETS[getattr(args, "preset", "paper")], seed=args.seed, **given)
+    return dataclasses.replace(optimize.PRESETS[getattr(args, "preset", "paper")], seed=args.seed,
+                               mode=getattr(args, "mode", "auto"), **given)
 
 
 def machine_string() -> str:

@@ -111,6 +111,8 @@ def run(args) -> int:
     res = pipeline.reconstruct(est, settings=settings, progress=bar, setup=setup, checkpoint_path=ckpt,
                                resume=args.resume)
     sys.stderr.write("\n")
+    if res.settings.get("stopped"):
+        print(f"warning: {res.settings['stopped']}", file=sys.stderr)
     res.save(out / "result.npz")
     ckpt.unlink(missing_ok=True)  # the result holds everything now; a stale checkpoint would mislead --resume
     rep = metrics.report(res, est, ref)
