@@ -353,8 +353,8 @@ class Studio:
         try:
             self.session.set_result(result)
             return True
-        except (OSError, ValueError) as e:
-            self.notify(None, "Result not saved", f"{type(e).__name__}: {e}. It is shown, but the project keeps its "
+        except (OSError, ValueError, DiffPhyError) as e:
+            self.notify(None, "Result not saved", f"{e} It is shown, but the project keeps its "
                         "previous result: free some space (or fix the folder's permissions) and run again.", "red")
             with self.ui.lock:
                 self.ui.run.message = "done, but the result could not be saved: " + str(e)

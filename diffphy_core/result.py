@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .body import BodyShape
-from .errors import InputError
+from .errors import DiffPhyError, InputError, NumericalError
 from .scene import Scene
 
 NQ = 7 + 4 * 16
@@ -52,14 +52,19 @@ class ReconstructionResult:
             "kin_landmarks_world", "joint_torques_nm", "contact_force_n", "contact_cop_m",
             "loss_history", "bad_frames", "intrinsics")}
         if not np.all(np.isfinite(self.qpos_frames)):
-            raise ValueError("refusing to save a result with NaN poses")
+            raise NumericalError(f"refusing to save {path}: the result holds NaN/inf poses")
         tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez_compressed(
-            tmp, fps=np.float64(self.fps), sim_dt_s=np.float64(self.sim_dt_s),
-            image_size=np.asarray(self.image_size, np.int64), body_json=np.str_(self.body.to_json()),
-            scene_json=np.str_(self.scene.to_json()), contact_groups=np.asarray(self.contact_groups, dtype=str),
-            settings_json=np.str_(json.dumps(self.settings)), **d)
-        os.replace(tmp, path)
+        try:
+            np.savez_compressed(
+                tmp, fps=np.float64(self.fps), sim_dt_s=np.float64(self.sim_dt_s),
+                image_size=np.asarray(self.image_size, np.int64), body_json=np.str_(self.body.to_json()),
+                scene_json=np.str_(self.scene.to_json()), contact_groups=np.asarray(self.contact_groups, dtype=str),
+                settings_json=np.str_(json.dumps(self.settings)), **d)
+            os.replace(tmp, path)
+        except OSError as e:
+            tmp.unlink(missing_ok=True)  # a half-written file must not be mistaken for a result
+            raise DiffPhyError(f"could not write {path}: {e.strerror or e}. Free some space or pick another "
+                               "--out folder; the previous file there is unchanged.") from None
 
     @staticmethod
     def load(path) -> "ReconstructionResult":

@@ -180,6 +180,7 @@ def test_disk_full_while_saving_a_result_keeps_the_previous_one(tmp_path, monkey
         run()
         assert "could not be saved" in st.ui.run.message and "No space left" in st.ui.run.message
         assert session.result_path.read_bytes() == good  # the previous result, whole
+        assert not list(session.folder.rglob("*.tmp*"))  # and no half-written file beside it
         reopened = Session.open(session.folder).load_result()
         assert reopened.loss_history[0] == 1.0
         assert not st.panels.run.disabled and st.panels.cancel.disabled  # the user can run again
