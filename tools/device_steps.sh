@@ -12,6 +12,10 @@ while IFS='|' read -r name secs args; do
   args="${args//OUTDIR/$OUT}"
   echo "== $name ($secs s): $args"
   start=$(date +%s)
-  timeout "$secs" python3 -c "import sys; from diffphy_core.cli import main; sys.exit(main(sys.argv[1:]))" $args > "$OUT/$name.log" 2>&1
+  if [[ "$args" == @* ]]; then  # "@script.py": a Python script instead of diffphy arguments
+    timeout "$secs" python3 "${args#@}" > "$OUT/$name.log" 2>&1
+  else
+    timeout "$secs" python3 -c "import sys; from diffphy_core.cli import main; sys.exit(main(sys.argv[1:]))" $args > "$OUT/$name.log" 2>&1
+  fi
   echo "   rc $? after $(( $(date +%s) - start )) s"
 done < "$1"
