@@ -56,12 +56,14 @@ class Settings:
 
 
 #: named settings. "paper": the paper's constants (1 ms steps, 960-step windows, 5 basins x 50
-#: BFGS iterations; hours per clip on a 2-core CPU). "fast": 5 ms steps, ~1 s windows, 2 x 15: on
-#: 1 s of the demo (2-core CPU, 485 s) it lowered foot skate 60 -> 10 %, TV 1.42 -> 0.42 m and
-#: MPJPE-G 144 -> 90 mm against the kinematic input (MPJPE and PA got worse: 23 -> 79, 15 -> 46 mm).
+#: BFGS iterations, kp 200 / kd 5; hours per clip on a 2-core CPU). "fast": 5 ms steps, ~1 s
+#: windows, 2 x 15, and PD gains five times stiffer (kp 1000, kd 20): with the paper's kp 200 the
+#: stance leg sags under body weight (100 N m is 0.5 rad of tracking error) and the body falls
+#: within a window. On 1 s of clean CMU walk (bench accuracy, 2-core CPU) the first window's loss
+#: after 5 BFGS steps was 9.8 with kp 200 and 1.0 with kp 1000.
 PRESETS: dict[str, Settings] = {
     "paper": Settings(),
-    "fast": Settings(window_steps=203, sim_dt_s=0.005, basin_steps=2, iterations=15),
+    "fast": Settings(window_steps=203, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0),
 }
 
 
