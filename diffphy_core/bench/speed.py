@@ -17,9 +17,10 @@ import numpy as np
 
 PAPER_LOSS_GRAD_S = 5.0
 
-#: the CPU options `--lean` applies (sim.SimOptions fields). Measured on the 2-core dev CPU (README,
-#: Speed): a cap of 12 contact points cut loss + gradient by ~1.25x with the rollout unchanged while
-#: fewer points touch; float32 gave nothing on XLA's CPU backend (0.95x) and is left off.
+#: the CPU options `--lean` applies (sim.SimOptions fields). Measured on the shared 2-core dev CPU
+#: (README, Speed): a cap of 12 contact points, 1.25x on a 40-step rollout at low load but 1.07x and
+#: 0.72x on the 957-step window under load; float32 gave nothing (0.95x) and is left off. Not a
+#: settled win: re-measure on an idle machine before making it a default.
 LEAN = {"max_contacts": 12}
 
 
