@@ -315,8 +315,11 @@ class Studio:
             return
         tr = self.tracks
         scene = Scene(world_from_camera=tr.world_from_camera, boxes=list(self.session.edits.boxes))
+        ckpt = self.session.folder / "results" / "checkpoint.npz"
+        ckpt.parent.mkdir(parents=True, exist_ok=True)
+        # a run killed with the studio goes on from its last finished window when restarted unedited
         req = RunRequest(est=self.session.load_estimates(), scene=scene, body=tr.body,
-                         settings=dict(self.session.edits.settings))
+                         settings=dict(self.session.edits.settings), checkpoint=ckpt)
         if not self.worker.start(req):  # another tab's press got there between the check and here
             self.notify(ev.client, "Already running", ALREADY_RUNNING, "yellow")
             return

@@ -24,6 +24,7 @@ class RunRequest:
     scene: object  # scene.Scene (ground + boxes)
     body: object  # body.BodyShape
     settings: dict  # optimize.Settings overrides
+    checkpoint: object = None  # Path: after each window the run's state goes there; a matching one is resumed
 
 
 class ReconstructWorker:
@@ -84,7 +85,10 @@ class ReconstructWorker:
             fields = {f.name for f in dataclasses.fields(optimize.Settings)}
             settings = optimize.Settings(**{k: v for k, v in req.settings.items() if k in fields})
             result = pipeline.reconstruct(req.est, scene=req.scene, body=req.body, settings=settings,
-                                          progress=self._progress, cancel=self._cancel.is_set)
+                                          progress=self._progress, cancel=self._cancel.is_set,
+                                          checkpoint_path=req.checkpoint, resume="if_matching")
+            if req.checkpoint is not None and not self._cancel.is_set():
+                req.checkpoint.unlink(missing_ok=True)  # finished: the result holds it all
         except DiffPhyError as e:
             error = str(e)
         except Exception as e:  # the UI must survive a crash in the core; show what happened
@@ -98,6 +102,6 @@ class ReconstructWorker:
             else:
                 self.status.message = (("cancelled, kept the best so far" if cancelled else "done")
                                        + f" in {time.time() - t0:.1f} s")
-                if result is not None and result.settings.get("stopped"):
+                if getattr(result, "settings", {}).get("stopped"):
                     self.status.message += "; " + result.settings["stopped"]
         self._on_done(result, error)

@@ -159,13 +159,14 @@ def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_
                 settings: Settings = Settings(), progress: Callable[[Progress], None] | None = None,
                 cancel: Callable[[], bool] | None = None, setup: Setup | None = None,
                 bad_frames: np.ndarray | None = None, objective=None, checkpoint_path=None,
-                resume: bool = False) -> ReconstructionResult:
+                resume: bool | str = False) -> ReconstructionResult:
     """Physics-based reconstruction of a clip. Cancel keeps the best motion so far.
 
     `objective` (optimize.WindowObjective) reuses a compiled loss for the same body, scene and
     settings; by default one is taken from the process-wide cache. checkpoint_path: after each
     finished window the run's state is written there (sequential mode); resume=True goes on from
-    the checkpoint found there (if any) instead of starting from the first window."""
+    the checkpoint found there (if any) instead of starting from the first window, and refuses one
+    of other inputs or settings; resume="if_matching" ignores such a checkpoint instead."""
     from pathlib import Path
 
     from .optimize import Checkpoint
@@ -186,6 +187,12 @@ def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_
         ckpt = None
         if resume and checkpoint_path is not None and Path(checkpoint_path).exists():
             ckpt = Checkpoint.load(checkpoint_path)
+            if resume == "if_matching":  # the studio: a checkpoint of an edited project is stale, not an error
+                from .optimize import plan_windows, run_fingerprint
+
+                plan = plan_windows(run_setup.n_frames, run_setup.fps, settings)
+                if ckpt.fingerprint != run_fingerprint(run_setup, settings, plan):
+                    ckpt = None
         on_window = (lambda c: c.save(checkpoint_path)) if checkpoint_path is not None else None
         out = optimize(run_setup, settings, progress, cancel, objective, resume=ckpt, on_window=on_window)
     else:

@@ -270,7 +270,8 @@ def test_memory_stays_flat_over_20_reconstructions(studio):
       1.4 MB; keeping every streamed motion (4.5 kB, 6 per run) 0.4 MB: a spy that did the latter
       grew it by 0.48 MB when this was written.
     - at most 2 live ReconstructionResults (the one shown, the previous one being replaced),
-      1 cached objective, 1 session listener, no leftover worker threads.
+      no objective compiled after the first run (the cache holds what earlier tests in this process
+      compiled too), 1 session listener, no leftover worker threads.
     """
     from app.state import Tracks
     from diffphy_core.result import ReconstructionResult
@@ -287,6 +288,8 @@ def test_memory_stays_flat_over_20_reconstructions(studio):
         _run(st)
         times.append(time.time() - t0)
         assert st.ui.run.error is None, st.ui.run.error
+        if i == 0:
+            objectives = set(optimize._OBJECTIVES)
         gc.collect()
         rss.append(_rss_mb())
         heap.append(tracemalloc.get_traced_memory()[0] / 1e6 if tracemalloc.is_tracing() else np.nan)
@@ -304,7 +307,7 @@ def test_memory_stays_flat_over_20_reconstructions(studio):
     assert heap[-1] - heap[4] < HEAP_GROWTH_MB, heap
     assert _live(ReconstructionResult) <= 2
     assert _live(Tracks) <= 3  # shown + the streamed copy being replaced + the main loop's
-    assert len(optimize._OBJECTIVES) == 1 and len(st.session.listeners) == 1
+    assert set(optimize._OBJECTIVES) == objectives and len(st.session.listeners) == 1
     assert not [t for t in threading.enumerate() if t.name == "reconstruct" and t.is_alive()]
     print(f"live: results {_live(ReconstructionResult)}, tracks {_live(Tracks)}, "
           f"loss history {len(st.ui.run.loss_history)}, undo {len(st.session._undo)}")

@@ -153,7 +153,7 @@ def test_worker_refuses_a_second_run_and_cancels(monkeypatch):
 
     started = threading.Event()
 
-    def fake_reconstruct(est, scene, body, settings, progress, cancel):
+    def fake_reconstruct(est, scene, body, settings, progress, cancel, **resume_kw):
         class P:
             window, n_windows, basin, iteration, loss, best_loss, qpos_frames = 0, 1, 0, 0, 2.0, 1.0, None
         while not cancel():
