@@ -434,6 +434,22 @@ def finite_difference_qvel(qpos, dt_s: float) -> np.ndarray:
     return np.concatenate([lin, ang.reshape(T, -1)], -1)
 
 
+def _calibration_inputs(shape: body.BodyShape, qpos, landmarks, weights):
+    """(landmarks (T, 22, 3), weights with 0 where a landmark is NaN, body positions (T, 17, 3) and
+    rotations (T, 17, 4) of the poses qpos (T, 71))."""
+    qpos = np.asarray(qpos, np.float64)
+    lm = np.asarray(landmarks, np.float64)
+    w = np.where(np.isfinite(lm).all(-1), np.asarray(weights, np.float64), 0.0)
+    bpos, bquat, _ = body.forward_kinematics(shape, qpos[:, :3], qpos[:, 3:7],
+                                             qpos[:, 7:].reshape(qpos.shape[0], -1, 4))
+    return lm, w, bpos, bquat
+
+
+def _bounded(shift: np.ndarray, max_norm: float) -> np.ndarray:
+    n = np.linalg.norm(shift)
+    return shift if n <= max_norm else shift * (max_norm / n)
+
+
 #: landmarks that are not joint centres: where an estimator puts them ("pelvis" between the hips, "spine", "thorax", the head
 #: points, heels and toes) differs between conventions and skeletons by several centimetres
 CALIBRATED_LANDMARKS = ("pelvis", "spine", "thorax", "nose", "head", "head_top", "l_heel", "r_heel", "l_toe", "r_toe")
@@ -449,11 +465,7 @@ def calibrate_landmarks(shape: body.BodyShape, qpos: np.ndarray, landmarks, weig
     centres are left alone: they define the bones the physics body is built from. Marker calibration
     as in motion-capture pipelines; the poses should then be solved again with the returned shape.
     """
-    qpos = np.asarray(qpos, np.float64)
-    lm = np.asarray(landmarks, np.float64)
-    w = np.where(np.isfinite(lm).all(-1), np.asarray(weights, np.float64), 0.0)
-    T = qpos.shape[0]
-    bpos, bquat, _ = body.forward_kinematics(shape, qpos[:, :3], qpos[:, 3:7], qpos[:, 7:].reshape(T, -1, 4))
+    lm, w, bpos, bquat = _calibration_inputs(shape, qpos, landmarks, weights)
     offsets = shape.landmark_offsets_m.copy()
     for name in names:
         i = _LM[name]
@@ -463,9 +475,7 @@ def calibrate_landmarks(shape: body.BodyShape, qpos: np.ndarray, landmarks, weig
         b = skeleton.LANDMARK_BODY_INDEX[i]
         local = quat.rotate(quat.conj(bquat[:, b]), np.nan_to_num(lm[:, i]) - bpos[:, b])
         fit = (wi[:, None] * local).sum(0) / wi.sum()
-        shift = fit - shape.landmark_offsets_m[i]
-        n = np.linalg.norm(shift)
-        offsets[i] = shape.landmark_offsets_m[i] + (shift if n <= max_shift_m else shift * (max_shift_m / n))
+        offsets[i] = shape.landmark_offsets_m[i] + _bounded(fit - shape.landmark_offsets_m[i], max_shift_m)
     return dataclasses.replace(shape, landmark_offsets_m=offsets)
 
 
@@ -485,11 +495,7 @@ def calibrate_joint_offsets(shape: body.BodyShape, qpos: np.ndarray, landmarks, 
     are fitted together (mirrored in y) so the body stays symmetric; each offset stays within
     max_shift_m of its current value. Solve the poses again with the returned shape.
     """
-    qpos = np.asarray(qpos, np.float64)
-    lm = np.asarray(landmarks, np.float64)
-    w = np.where(np.isfinite(lm).all(-1), np.asarray(weights, np.float64), 0.0)
-    T = qpos.shape[0]
-    bpos, bquat, _ = body.forward_kinematics(shape, qpos[:, :3], qpos[:, 3:7], qpos[:, 7:].reshape(T, -1, 4))
+    lm, w, bpos, bquat = _calibration_inputs(shape, qpos, landmarks, weights)
     offsets = shape.offsets_m.copy()
     mirror = np.array([1.0, -1.0, 1.0])
     for left, right in pairs:
@@ -505,9 +511,7 @@ def calibrate_joint_offsets(shape: body.BodyShape, qpos: np.ndarray, landmarks, 
             continue
         fit_left = (fits[0] + fits[1]) / wsum
         b_left, b_right = skeleton.BODIES.index(left), skeleton.BODIES.index(right)
-        shift = fit_left - shape.offsets_m[b_left]
-        n = np.linalg.norm(shift)
-        shift = shift if n <= max_shift_m else shift * (max_shift_m / n)
+        shift = _bounded(fit_left - shape.offsets_m[b_left], max_shift_m)
         offsets[b_left] = shape.offsets_m[b_left] + shift
         offsets[b_right] = shape.offsets_m[b_right] + mirror * shift
     return dataclasses.replace(shape, offsets_m=offsets)
