@@ -14,7 +14,7 @@ from . import body as body_mod
 from . import quat, retarget
 from .errors import InputError, NumericalError
 from .estimates import KinematicEstimates
-from .optimize import Progress, Settings, optimize
+from .optimize import Checkpoint, Progress, Settings, optimize, plan_windows, run_fingerprint
 from .result import ReconstructionResult
 from .scene import Scene
 
@@ -169,7 +169,6 @@ def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_
     of other inputs or settings; resume="if_matching" ignores such a checkpoint instead."""
     from pathlib import Path
 
-    from .optimize import Checkpoint
     from . import sim
 
     setup = setup or prepare(est, scene, body, bad_frames)
@@ -188,8 +187,6 @@ def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_
         if resume and checkpoint_path is not None and Path(checkpoint_path).exists():
             ckpt = Checkpoint.load(checkpoint_path)
             if resume == "if_matching":  # the studio: a checkpoint of an edited project is stale, not an error
-                from .optimize import plan_windows, run_fingerprint
-
                 plan = plan_windows(run_setup.n_frames, run_setup.fps, settings)
                 if ckpt.fingerprint != run_fingerprint(run_setup, settings, plan):
                     ckpt = None
