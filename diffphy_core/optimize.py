@@ -308,16 +308,13 @@ class Checkpoint:
 
     def save(self, path) -> None:
         """Write-then-rename, so a kill mid-write leaves the previous checkpoint intact."""
-        import os
-        from pathlib import Path
+        import io
 
-        path = Path(path)
-        tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "wb") as f:
-            np.savez(f, **{k: np.asarray(v) for k, v in dataclasses.asdict(self).items()})
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        from .atomic import write_atomic
+
+        buf = io.BytesIO()
+        np.savez(buf, **{k: np.asarray(v) for k, v in dataclasses.asdict(self).items()})
+        write_atomic(path, buf.getvalue())
 
     @staticmethod
     def load(path) -> "Checkpoint":

@@ -19,8 +19,9 @@ import json
 import os
 import re
 import shutil
-import tempfile
 from pathlib import Path
+
+from .atomic import write_atomic as _write_atomic
 from typing import Callable
 
 import numpy as np
@@ -76,20 +77,6 @@ def safe_filename(name: str, default: str = "upload") -> str:
     base = re.sub(r"[^A-Za-z0-9._-]", "_", base).lstrip(".")
     base = base[-100:]
     return base or default
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 class Session:
