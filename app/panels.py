@@ -120,7 +120,7 @@ def build(server: viser.ViserServer, n_frames: int, fps: float, image: np.ndarra
                            scales={"x": {"time": False}})
         adv = {}
         with g.add_folder("Advanced", expand_by_default=False):
-            d = optimize.PRESETS["fast"]
+            d = optimize.PRESETS[optimize.DEFAULT_PRESET]
             for name, (step, lo) in ADVANCED_FIELDS.items():
                 adv[name] = g.add_number(name, initial_value=getattr(d, name), step=step, min=lo)
     with tabs.add_tab("Results", viser.Icon.CHART_LINE):

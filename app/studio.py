@@ -194,7 +194,7 @@ class Studio:
         # reconstruct
         p.run.on_click(self._guard(self._start_run))
         p.cancel.on_click(lambda ev: self.worker.cancel())
-        defaults = optimize.PRESETS["fast"]
+        defaults = optimize.PRESETS[optimize.DEFAULT_PRESET]
         for name, h in p.advanced.items():
             def make_adv(n, handle):
                 kind = type(getattr(defaults, n))  # int fields stay ints
@@ -257,7 +257,7 @@ class Studio:
             p.box_size.value = tuple(2.0 * np.asarray(e.boxes[sel].half_size_m))
         p.height.value = round(float(tr.body.height_m), 3)
         p.mass.value = round(float(tr.body.mass_kg), 2)
-        defaults = optimize.PRESETS["fast"]
+        defaults = optimize.PRESETS[optimize.DEFAULT_PRESET]
         for name, h in p.advanced.items():
             h.value = e.settings.get(name, getattr(defaults, name))
         p.bad_info.content = f"**Bad frames:** {panels.frame_ranges(e.bad_frames)}"
@@ -493,7 +493,7 @@ class Studio:
         p = self.panels
         self._run_shown = run.updates if run.running else -1
         if run.n_windows:
-            d = optimize.Settings(**{k: v for k, v in self.session.edits.settings.items() if hasattr(optimize.Settings, k)})
+            d = optimize.settings_with(self.session.edits.settings)
             per_window = max(d.basin_steps * max(d.iterations, 1), 1)
             done = run.window + min((run.basin * d.iterations + run.iteration) / per_window, 1.0)
             p.progress.value = float(np.clip(100.0 * done / run.n_windows, 0, 100)) if run.running else 100.0

@@ -82,8 +82,7 @@ class ReconstructWorker:
         result, error = None, None
         t0 = time.time()
         try:
-            fields = {f.name for f in dataclasses.fields(optimize.Settings)}
-            settings = optimize.Settings(**{k: v for k, v in req.settings.items() if k in fields})
+            settings = optimize.settings_with(req.settings)
             result = pipeline.reconstruct(req.est, scene=req.scene, body=req.body, settings=settings,
                                           progress=self._progress, cancel=self._cancel.is_set,
                                           checkpoint_path=req.checkpoint, resume="if_matching")

@@ -49,6 +49,8 @@ class Settings:
     solver_iterations: int = 4
     max_line_search_evals: int = 20  # evaluations without an accepted BFGS step that end a local search
     contact: str = "all"  # capsules that collide with the world: all, lower, feet (body.CONTACT_SETS)
+    dtype: str = "float64"  # precision of the simulated rollout (sim.SimOptions.dtype): float64 or float32
+    max_contacts: int = 0  # deepest contact points MJX keeps per step (sim.SimOptions.max_contacts; 0 = all)
     mode: str = "auto"  # "sequential" (windows in order), "parallel" (all windows batched), "auto": parallel on a GPU
 
     def weights(self) -> LossWeights:
@@ -65,6 +67,17 @@ PRESETS: dict[str, Settings] = {
     "paper": Settings(),
     "fast": Settings(window_steps=203, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0),
 }
+#: what `diffphy reconstruct`, the studio and the benches use unless told otherwise: the paper's
+#: constants take hours per clip on a CPU, and on the clean accuracy bench "fast" was also the more
+#: accurate (README, Accuracy)
+DEFAULT_PRESET = "fast"
+
+
+def settings_with(overrides: dict | None = None, preset: str = DEFAULT_PRESET) -> Settings:
+    """The preset's Settings with the given fields replaced; unknown names are ignored (a project
+    saved by another version may hold fields this one lacks)."""
+    names = {f.name for f in dataclasses.fields(Settings)}
+    return dataclasses.replace(PRESETS[preset], **{k: v for k, v in (overrides or {}).items() if k in names})
 
 
 @dataclasses.dataclass
@@ -118,7 +131,8 @@ class WindowObjective:
         jax.config.update("jax_enable_x64", True)
         self.setup, self.settings, self.plan = setup, settings, plan
         self.options = sim.SimOptions(dt_s=plan.dt_s, kp=settings.kp, kd=settings.kd,
-                                      solver_iterations=settings.solver_iterations, contact=settings.contact)
+                                      solver_iterations=settings.solver_iterations, contact=settings.contact,
+                                      dtype=settings.dtype, max_contacts=settings.max_contacts)
         self.model = sim.build_model(setup.body, setup.scene, self.options)
         self.rollout = sim.MjxRollout(self.model, self.options)
         F, n = plan.frames, plan.steps_per_frame
@@ -271,7 +285,8 @@ def cached_objective(setup, settings: Settings, plan: WindowPlan) -> WindowObjec
     process (the studio's second run, the next clip of a batch with the same body); the persistent
     JAX cache serves repeats across processes."""
     compile_fields = (settings.kp, settings.kd, settings.w_root, settings.w_joint, settings.w_image,
-                      settings.w_limit, settings.solver_iterations, settings.contact)
+                      settings.w_limit, settings.solver_iterations, settings.contact, settings.dtype,
+                      settings.max_contacts)
     key = (setup.body.to_json(), setup.scene.to_json(), tuple(np.asarray(setup.intrinsics).tolist()),
            compile_fields, plan.frames, plan.steps_per_frame, plan.dt_s)
     if key not in _OBJECTIVES:

@@ -32,3 +32,38 @@ def test_reconstruct_bad_file_is_one_line_error(tmp_path, capsys):
     assert cli.main(["reconstruct", str(bad), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "est.npz" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_settings_flags_default_to_the_default_preset_and_override_fields():
+    """reconstruct and the benches parse the same flags (commands/settings_args)."""
+    import argparse
+    import dataclasses
+
+    import pytest
+
+    from diffphy_core import optimize
+    from diffphy_core.commands import settings_args
+    from diffphy_core.errors import InputError
+
+    p = argparse.ArgumentParser()
+    settings_args.add(p)
+    assert settings_args.settings_from(p.parse_args([])) == optimize.PRESETS[optimize.DEFAULT_PRESET]
+    s = settings_args.settings_from(p.parse_args(["--preset", "paper", "--kp", "300", "--sim-dt", "0.002",
+                                                  "--dtype", "float32", "--max-contacts", "8", "--mode", "parallel"]))
+    assert s == dataclasses.replace(optimize.PRESETS["paper"], kp=300.0, sim_dt_s=0.002, dtype="float32",
+                                    max_contacts=8, mode="parallel")
+    with pytest.raises(InputError, match="--sim-dt must be positive"):
+        settings_args.settings_from(p.parse_args(["--sim-dt", "0"]))
+    with pytest.raises(InputError, match="--max-contacts"):
+        settings_args.settings_from(p.parse_args(["--max-contacts", "-1"]))
+
+
+def test_settings_reach_the_simulation_options(demo_setup):
+    """dtype and max_contacts are simulation options: the compiled objective must use them."""
+    from diffphy_core import optimize
+
+    s = optimize.settings_with({"dtype": "float32", "max_contacts": 6, "window_steps": 42, "sim_dt_s": 0.005})
+    plan = optimize.plan_windows(demo_setup.n_frames, demo_setup.fps, s)
+    obj = optimize.WindowObjective(demo_setup, s, plan)
+    assert obj.options.dtype == "float32" and obj.options.max_contacts == 6
+    assert obj.rollout.options.dtype == "float32"

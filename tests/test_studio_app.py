@@ -4,6 +4,7 @@ refusal of a second run, argument checks."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import threading
 import time
 import urllib.error
@@ -153,7 +154,11 @@ def test_worker_refuses_a_second_run_and_cancels(monkeypatch):
 
     started = threading.Event()
 
+    seen = {}
+
     def fake_reconstruct(est, scene, body, settings, progress, cancel, **resume_kw):
+        seen["settings"] = settings
+
         class P:
             window, n_windows, basin, iteration, loss, best_loss, qpos_frames = 0, 1, 0, 0, 2.0, 1.0, None
         while not cancel():
@@ -175,6 +180,13 @@ def test_worker_refuses_a_second_run_and_cancels(monkeypatch):
     assert time.time() - t0 < 1.0 and not w.running
     assert done == [("best-so-far", None)] and not w.status.running and w.status.updates >= 1
     assert w.status.loss_history[0] == 1.0 and "cancelled" in w.status.message
+    # the fields the user did not touch are the ones the Advanced panel shows (the default preset),
+    # not the paper constants that optimize.Settings() holds
+    from diffphy_core import optimize
+
+    shown = optimize.PRESETS[optimize.DEFAULT_PRESET]
+    assert seen["settings"] == dataclasses.replace(shown, iterations=2)
+    assert seen["settings"].window_steps == 203 and seen["settings"].kp == 1000.0
 
 
 def test_video_without_estimates_is_refused(tmp_path):

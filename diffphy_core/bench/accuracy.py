@@ -30,20 +30,12 @@ VIDEO_FPS = 30.0
 
 
 # ---------------------------------------------------------------- shared helpers
-def add_settings_args(p, window_steps: int | None = None, basin_steps: int | None = None,
-                      iterations: int | None = None) -> None:
-    """Reconstruction settings of a benchmark: a preset (optimize.PRESETS), each field overridable."""
-    p.add_argument("--preset", choices=("paper", "fast"), default="paper",
-                   help="paper: 1 ms steps, 960-step windows, 5 basins x 50 BFGS iterations; fast: see README")
-    p.add_argument("--window-steps", type=int, default=window_steps, help="simulation steps per window (paper: 960)")
-    p.add_argument("--basin-steps", type=int, default=basin_steps, help="local searches per window (paper: 5)")
-    p.add_argument("--iterations", type=int, default=iterations, help="BFGS iterations per local search (paper: 50)")
-    p.add_argument("--sim-dt", type=float, default=None, help="simulation step (s; paper: 0.001)")
-    p.add_argument("--kp", type=float, default=None, help="PD stiffness (N m / rad; paper: 200)")
-    p.add_argument("--kd", type=float, default=None, help="PD damping (N m s / rad; paper: 5)")
-    p.add_argument("--mode", choices=("auto", "sequential", "parallel"), default="auto",
-                   help="windows in order, or all batched (auto: batched on a GPU)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (basin hopping; noise of the noisy protocol)")
+def add_settings_args(p) -> None:
+    """Reconstruction settings of a benchmark (commands/settings_args: the same flags as
+    `diffphy reconstruct`), plus the benches' output flags."""
+    from ..commands import settings_args
+
+    settings_args.add(p)
     p.add_argument("--json", type=Path, default=None, help="write the results here")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.add_argument("--kinematics-only", action="store_true",
@@ -60,16 +52,10 @@ def _require(module: str, why: str):
 
 
 def make_settings(args):
-    optimize = _require("diffphy_core.optimize", "the benchmark")
-    fields = {"window_steps": args.window_steps, "basin_steps": args.basin_steps, "iterations": args.iterations,
-              "sim_dt_s": args.sim_dt, "kp": args.kp, "kd": args.kd}
-    for name, v in fields.items():
-        if v is not None and v <= 0:
-            flag = {"sim_dt_s": "sim-dt"}.get(name, name.replace("_", "-"))
-            raise InputError("<command line>", f"--{flag} must be positive, found {v}.", "pass a positive number.", name)
-    given = {k: v for k, v in fields.items() if v is not None}
-    return dataclasses.replace(optimize.PRESETS[getattr(args, "preset", "paper")], seed=args.seed,
-                               mode=getattr(args, "mode", "auto"), **given)
+    _require("diffphy_core.optimize", "the benchmark")
+    from ..commands import settings_args
+
+    return settings_args.settings_from(args)
 
 
 def machine_string() -> str:

@@ -6,27 +6,16 @@ import sys
 import time
 from pathlib import Path
 
-def register(sub) -> None:
-    from ..optimize import Settings
+from . import settings_args
 
-    d = Settings()
+
+def register(sub) -> None:
     p = sub.add_parser("reconstruct", help="physics-based reconstruction of a clip (writes result.npz + metrics.json)")
     p.add_argument("estimates", help="KinematicEstimates .npz (see `diffphy import`)")
     p.add_argument("--video", help="the clip's video (checks the frame count)")
     p.add_argument("--out", default="out", help="output folder (default: out)")
     p.add_argument("--reference", help="ground truth (KinematicEstimates .npz) for MPJPE-G/MPJPE/PA")
-    p.add_argument("--preset", choices=("paper", "fast"), default="paper",
-                   help="paper: 1 ms steps, 960-step windows, 5 x 50 BFGS (hours on a laptop); "
-                        "fast: 5 ms steps, ~1 s windows, 2 x 15 (minutes per second of video)")
-    p.add_argument("--window-steps", type=int, help=f"simulation steps per window (paper {d.window_steps})")
-    p.add_argument("--basin-steps", type=int, help=f"local searches per window (paper {d.basin_steps})")
-    p.add_argument("--iterations", type=int, help=f"BFGS iterations per basin (paper {d.iterations})")
-    p.add_argument("--sim-dt", type=float, help=f"simulation step, seconds (paper {d.sim_dt_s})")
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--mode", choices=("auto", "sequential", "parallel"), default=d.mode,
-                   help="windows in order (exactly continuous) or all at once (batched; default on a GPU)")
-    p.add_argument("--contact", choices=("all", "lower", "feet"), default=d.contact,
-                   help="capsules that collide with ground and boxes (fewer is faster)")
+    settings_args.add(p)
     p.add_argument("--device", choices=("auto", "cpu", "gpu"), default="auto", help="JAX device (gpu needs the gpu extra)")
     p.add_argument("--seconds", type=float, help="only the first S seconds of the clip")
     p.add_argument("--height", type=float, help="subject height, metres (overrides the estimate)")
@@ -87,14 +76,7 @@ def run(args) -> int:
         ref = est_mod.load(args.reference)
         if args.seconds:
             ref = ref.slice(0, est.n_frames)
-    import dataclasses
-
-    from ..optimize import PRESETS
-
-    chosen = {"window_steps": args.window_steps, "basin_steps": args.basin_steps, "iterations": args.iterations,
-              "sim_dt_s": args.sim_dt}
-    settings = dataclasses.replace(PRESETS[args.preset], seed=args.seed, mode=args.mode, contact=args.contact,
-                                   **{k: v for k, v in chosen.items() if v is not None})
+    settings = settings_args.settings_from(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()

@@ -1,0 +1,51 @@
+"""Reconstruction settings on the command line, shared by `diffphy reconstruct` and the benches:
+a preset (optimize.PRESETS, default optimize.DEFAULT_PRESET) with any field overridden."""
+from __future__ import annotations
+
+import dataclasses
+
+from ..errors import InputError
+
+#: flag -> Settings field, for the numeric overrides that must be positive
+POSITIVE = {"window_steps": "window-steps", "basin_steps": "basin-steps", "iterations": "iterations",
+            "sim_dt_s": "sim-dt", "kp": "kp", "kd": "kd"}
+
+
+def add(p) -> None:
+    from ..optimize import DEFAULT_PRESET, PRESETS
+
+    paper = PRESETS["paper"]
+    p.add_argument("--preset", choices=tuple(PRESETS), default=DEFAULT_PRESET,
+                   help=f"(default {DEFAULT_PRESET}) fast: 5 ms steps, ~1 s windows, 2 basins x 15 BFGS steps, "
+                        "kp 1000 / kd 20; paper: 1 ms steps, 960-step windows, 5 x 50, kp 200 / kd 5 (hours on a CPU)")
+    p.add_argument("--window-steps", type=int, help=f"simulation steps per window (paper {paper.window_steps})")
+    p.add_argument("--basin-steps", type=int, help=f"local searches per window (paper {paper.basin_steps})")
+    p.add_argument("--iterations", type=int, help=f"BFGS iterations per local search (paper {paper.iterations})")
+    p.add_argument("--sim-dt", dest="sim_dt_s", type=float, help=f"simulation step, seconds (paper {paper.sim_dt_s})")
+    p.add_argument("--kp", type=float, help=f"PD stiffness, N m / rad (paper {paper.kp:g})")
+    p.add_argument("--kd", type=float, help=f"PD damping, N m s / rad (paper {paper.kd:g})")
+    p.add_argument("--seed", type=int, default=paper.seed, help="random seed of basin hopping")
+    p.add_argument("--mode", choices=("auto", "sequential", "parallel"), default=paper.mode,
+                   help="windows in order (exactly continuous) or all at once (batched; auto: batched on a GPU)")
+    p.add_argument("--contact", choices=("all", "lower", "feet"), default=paper.contact,
+                   help="capsules that collide with ground and boxes (fewer is faster)")
+    p.add_argument("--dtype", choices=("float64", "float32"), default=paper.dtype,
+                   help="precision of the simulation (float32: faster on a GPU)")
+    p.add_argument("--max-contacts", type=int, default=paper.max_contacts,
+                   help="deepest contact points the simulation keeps per step (0: all)")
+
+
+def settings_from(args):
+    """optimize.Settings from parsed arguments; a non-positive number is refused naming its flag."""
+    from ..optimize import PRESETS
+
+    given = {k: getattr(args, k, None) for k in POSITIVE}
+    for name, v in given.items():
+        if v is not None and v <= 0:
+            raise InputError("<command line>", f"--{POSITIVE[name]} must be positive, found {v}.",
+                             "pass a positive number.", name)
+    if getattr(args, "max_contacts", 0) < 0:
+        raise InputError("<command line>", f"--max-contacts must be 0 or more, found {args.max_contacts}.",
+                         "pass 0 (keep every contact) or a positive cap.", "max_contacts")
+    fixed = {k: getattr(args, k) for k in ("seed", "mode", "contact", "dtype", "max_contacts") if hasattr(args, k)}
+    return dataclasses.replace(PRESETS[args.preset], **fixed, **{k: v for k, v in given.items() if v is not None})
