@@ -46,6 +46,7 @@ class RunStatus:
     best_loss: float = float("nan")
     loss_history: list = dataclasses.field(default_factory=list)
     updates: int = 0  # progress callbacks received in this run
+    elapsed_s: float = float("nan")  # wall time of the last finished run (the core's reconstruct call)
     message: str = ""
     error: str | None = None
 

@@ -93,14 +93,16 @@ class ReconstructWorker:
         except Exception as e:  # the UI must survive a crash in the core; show what happened
             error = f"{type(e).__name__}: {e}"
             traceback.print_exc()
+        elapsed = time.time() - t0
         with self.lock:
             self.status.running = False
+            self.status.elapsed_s = elapsed
             cancelled = self._cancel.is_set()
             if error:
                 self.status.error, self.status.message = error, "failed: " + error
             else:
                 self.status.message = (("cancelled, kept the best so far" if cancelled else "done")
-                                       + f" in {time.time() - t0:.1f} s")
+                                       + f" in {elapsed:.1f} s")
                 if getattr(result, "settings", {}).get("stopped"):
                     self.status.message += "; " + result.settings["stopped"]
         self._on_done(result, error)

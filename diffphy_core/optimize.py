@@ -52,6 +52,11 @@ class Settings:
     dtype: str = "float64"  # precision of the simulated rollout (sim.SimOptions.dtype): float64 or float32
     max_contacts: int = 0  # deepest contact points MJX keeps per step (sim.SimOptions.max_contacts; 0 = all)
     mode: str = "auto"  # "sequential" (windows in order), "parallel" (all windows batched), "auto": parallel on a GPU
+    # sequential mode, windows after the first: "continuous" starts each exactly at its predecessor's
+    # simulated state (one continuous simulation); "soft" frees that initial state, starting from the
+    # predecessor's, with the join penalty below on moving away from it (the paper's stitched
+    # windows: a window can correct the drift it inherits, at the price of a small jump at the join)
+    join: str = "continuous"
 
     def weights(self) -> LossWeights:
         return LossWeights(self.w_root, self.w_joint, self.w_image, self.w_limit)
@@ -78,6 +83,14 @@ def settings_with(overrides: dict | None = None, preset: str = DEFAULT_PRESET) -
     saved by another version may hold fields this one lacks)."""
     names = {f.name for f in dataclasses.fields(Settings)}
     return dataclasses.replace(PRESETS[preset], **{k: v for k, v in (overrides or {}).items() if k in names})
+
+
+#: the join penalty (soft joins; parallel mode): JOIN_POSE_WEIGHT per m^2 of root position and
+#: rad^2 of rotation, JOIN_VEL_WEIGHT per (m/s)^2 and (rad/s)^2 of velocity, between a window's
+#: initial state and its predecessor's state at the join
+JOIN_POSE_WEIGHT = 100.0
+JOIN_VEL_WEIGHT = 0.01
+JOINS = ("continuous", "soft")
 
 
 @dataclasses.dataclass
@@ -144,7 +157,7 @@ class WindowObjective:
         K = jnp.asarray(setup.intrinsics)
         w = settings.weights()
 
-        def window_loss(x, base_q0, base_v0, free_init, kin_q, kp2d, conf, mask):
+        def window_loss(x, base_q0, base_v0, free_init, kin_q, kp2d, conf, mask, join_weight):
             xk = x[: self.n_knot].reshape(F + 1, 16, 3)
             xi = x[self.n_knot:] * free_init
             dq, dv = xi[:54], xi[54:]
@@ -170,7 +183,9 @@ class WindowObjective:
             }
             q_before = jnp.concatenate([q0[None], qp[:-1]], 0)
             v_before = jnp.concatenate([v0[None], qv[:-1]], 0)
-            return losses.total_loss(terms, w), (qf, vf, terms, u, q_before, v_before)
+            # soft join: moving the initial state off the predecessor's costs (0 in the first window)
+            join = JOIN_POSE_WEIGHT * jnp.sum(dq ** 2) + JOIN_VEL_WEIGHT * jnp.sum(dv ** 2)
+            return losses.total_loss(terms, w) + join_weight * join, (qf, vf, terms, u, q_before, v_before)
 
         self._loss_fn = window_loss
         self._vg = jax.jit(jax.value_and_grad(window_loss, has_aux=True))
@@ -296,11 +311,14 @@ def cached_objective(setup, settings: Settings, plan: WindowPlan) -> WindowObjec
     return _OBJECTIVES[key]
 
 
-def _window_args(setup, plan: WindowPlan, start: int, base_q0, base_v0, free_init: bool):
+def _window_args(setup, plan: WindowPlan, start: int, base_q0, base_v0, free_init: bool, join_weight: float = 0.0):
+    """The loss's per-window arguments: initial state (base + offsets where free_init), the
+    window's kinematic poses, 2D keypoints, confidences, good-frame mask, and the weight of the
+    join penalty on the initial-state offsets (1 for a soft join, else 0)."""
     sl = slice(start, start + plan.frames + 1)
     mask = (~setup.bad_frames[sl]).astype(np.float64)
     return (np.asarray(base_q0), np.asarray(base_v0), np.float64(1.0 if free_init else 0.0),
-            setup.kin_qpos_frames[sl], setup.keypoints_2d[sl], setup.confidence[sl], mask)
+            setup.kin_qpos_frames[sl], setup.keypoints_2d[sl], setup.confidence[sl], mask, np.float64(join_weight))
 
 
 @dataclasses.dataclass
@@ -373,6 +391,8 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
     from its own seed, so a resumed run gives exactly the uninterrupted run's result."""
     from .errors import InputError
 
+    if settings.join not in JOINS:
+        raise InputError(None, f"unknown window join {settings.join!r}.", f"use one of {', '.join(JOINS)}.", "join")
     T = setup.kin_qpos_frames.shape[0]
     plan = plan_windows(T, setup.fps, settings)
     obj = objective or cached_objective(setup, settings, plan)
@@ -401,10 +421,11 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
         if wi < first:
             continue
         rng = np.random.default_rng([settings.seed, wi])
-        free = wi == 0
+        soft = wi > 0 and settings.join == "soft"
+        free = wi == 0 or soft
         if wi > 0:
             base_q0, base_v0 = state_q[start], state_v[start]
-        args = _window_args(setup, plan, start, base_q0, base_v0, free)
+        args = _window_args(setup, plan, start, base_q0, base_v0, free, 1.0 if soft else 0.0)
         best = {"f": math.inf, "x": np.zeros(obj.n_vars), "aux": None}
         counters = {"evals": 0, "basin": 0, "iter": 0, "since_iter": 0}
         basin_best = {"f": math.inf, "x": None}

@@ -16,12 +16,8 @@ from typing import Callable
 import numpy as np
 
 from .errors import Cancelled
-from .optimize import (Progress, Settings, WindowPlan, _LineSearchStalled, _window_args, cached_objective,
-                       local_search, metropolis_accept, plan_windows)
-
-#: weights of the join penalty: positions (m^2) and rotations (rad^2), and velocities ((m/s)^2, (rad/s)^2)
-JOIN_POSE_WEIGHT = 100.0
-JOIN_VEL_WEIGHT = 0.01
+from .optimize import (JOIN_POSE_WEIGHT, JOIN_VEL_WEIGHT, Progress, Settings, WindowPlan, _LineSearchStalled,
+                       _window_args, cached_objective, local_search, metropolis_accept, plan_windows)
 
 
 class JointObjective:
@@ -37,8 +33,8 @@ class JointObjective:
         offs = np.array([plan.starts[k + 1] - plan.starts[k] for k in range(W - 1)], int)
         loss_fn = obj._loss_fn
 
-        def joint(X, base_q0, base_v0, free, kin_q, kp2d, conf, mask):
-            f, aux = jax.vmap(loss_fn)(X, base_q0, base_v0, free, kin_q, kp2d, conf, mask)
+        def joint(X, base_q0, base_v0, free, kin_q, kp2d, conf, mask, join_weight):
+            f, aux = jax.vmap(loss_fn)(X, base_q0, base_v0, free, kin_q, kp2d, conf, mask, join_weight)
             qf, vf = aux[0], aux[1]
             total = jnp.sum(f)
             if W > 1:

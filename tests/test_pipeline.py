@@ -170,3 +170,41 @@ def test_a_window_that_only_simulates_to_nan_stops_the_run_and_keeps_the_finishe
     assert np.isfinite(res.qpos_frames).all() and np.isfinite(res.qpos_steps).all()
     assert res.qpos_steps.shape[0] == plan.starts[1] * plan.steps_per_frame
     np.testing.assert_array_equal(res.qpos_frames[done:], pipeline._settle_initial_height(demo_setup).kin_qpos_frames[done:])
+
+
+def test_soft_join_penalty_is_the_hand_computed_one(demo_setup, tiny_settings, tiny_objective):
+    """The join penalty adds JOIN_POSE_WEIGHT |dq|^2 + JOIN_VEL_WEIGHT |dv|^2 of the initial-state
+    offsets to the loss, only where join_weight is 1."""
+    from diffphy_core import optimize
+
+    obj, plan = tiny_objective, tiny_objective.plan
+    rng = np.random.default_rng(3)
+    x = np.zeros(obj.n_vars)
+    x[obj.n_knot:] = 0.01 * rng.normal(size=108)
+    q0, v0 = demo_setup.kin_qpos_frames[0], demo_setup.kin_qvel_frames[0]
+    f_off, _ = obj.value(x, optimize._window_args(demo_setup, plan, 0, q0, v0, True, 0.0))
+    f_on, _ = obj.value(x, optimize._window_args(demo_setup, plan, 0, q0, v0, True, 1.0))
+    dq, dv = x[obj.n_knot: obj.n_knot + 54], x[obj.n_knot + 54:]
+    want = optimize.JOIN_POSE_WEIGHT * dq @ dq + optimize.JOIN_VEL_WEIGHT * dv @ dv
+    assert f_on - f_off == pytest.approx(want, rel=1e-9)
+
+
+def test_soft_joins_free_later_windows_start_and_stay_near_the_join(demo_estimates, demo_setup, tiny_settings,
+                                                                    tiny_objective):
+    """join="soft": windows after the first optimise their initial state; the motion jumps at the
+    join by no more than the penalty lets it (a few cm), and is finite."""
+    est = demo_estimates.slice(0, 16)
+    seen = []
+    soft = dataclasses.replace(tiny_settings, join="soft", mode="sequential")
+    res = pipeline.reconstruct(est, settings=soft, setup=demo_setup, objective=tiny_objective,
+                               progress=seen.append)
+    assert {p.window for p in seen} == set(range(len(res.settings["window_starts"])))
+    assert np.all(np.isfinite(res.qpos_frames))
+    starts = res.settings["window_starts"]
+    assert len(starts) >= 2
+    step = np.linalg.norm(np.diff(res.qpos_frames[:, :3], axis=0), axis=1)  # root motion per frame, m
+    for s in starts[1:]:
+        assert step[s - 1] < 0.05, (s, step)  # the demo walks ~1 cm per frame; a jump of 5 cm would show
+    with pytest.raises(InputError, match="unknown window join"):
+        pipeline.reconstruct(est, settings=dataclasses.replace(soft, join="glue"), setup=demo_setup,
+                             objective=tiny_objective)

@@ -38,6 +38,8 @@ def add_settings_args(p) -> None:
     settings_args.add(p)
     p.add_argument("--json", type=Path, default=None, help="write the results here")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.add_argument("--result", type=Path, default=None,
+                   help="also write the reconstruction here (result.npz: open it with `diffphy evaluate` or export it)")
     p.add_argument("--kinematics-only", action="store_true",
                    help="stop before the physics (body, ground and retargeted input only; fast)")
 
@@ -81,7 +83,7 @@ def machine_string() -> str:
 
 
 def reconstruct_and_score(est, settings, estimates_2d, reference, quiet: bool = False,
-                          kinematics_only: bool = False):
+                          kinematics_only: bool = False, result_path=None):
     """Run the lead's pipeline on est and score it: (report, scene, seconds).
 
     kinematics_only stops after pipeline.prepare (body, ground, retargeting: no physics), for quick
@@ -104,6 +106,8 @@ def reconstruct_and_score(est, settings, estimates_2d, reference, quiet: bool = 
     res = pipeline.reconstruct(est, scene=None, settings=settings, progress=progress, cancel=None)
     if not quiet:
         print(file=sys.stderr)
+    if result_path is not None:
+        res.save(result_path)
     return metrics.report(res, estimates=estimates_2d, reference=reference), res.scene, time.perf_counter() - t0
 
 
@@ -173,10 +177,10 @@ def make_inputs(mocap: Path, protocol: str, seconds: float, start_s: float, seed
 
 
 def run_accuracy(mocap: Path, protocol: str, seconds: float, start_s: float, settings, quiet: bool = False,
-                 kinematics_only: bool = False) -> dict:
+                 kinematics_only: bool = False, result_path=None) -> dict:
     t0 = time.perf_counter()
     est, clean, world_from_camera = make_inputs(mocap, protocol, seconds, start_s, settings.seed)
-    rep, scene, rec_s = reconstruct_and_score(est, settings, clean, clean, quiet, kinematics_only)
+    rep, scene, rec_s = reconstruct_and_score(est, settings, clean, clean, quiet, kinematics_only, result_path)
     true_up = np.asarray(world_from_camera)[2, :3]  # the mocap's z axis in the camera frame
     return {
         "benchmark": "accuracy", "protocol": protocol, "mocap": Path(mocap).name, "start_s": start_s,
@@ -206,7 +210,7 @@ def register(bsub) -> None:
 def run(args) -> int:
     settings = make_settings(args)
     out = run_accuracy(args.mocap, args.protocol, args.seconds, args.start_s, settings, args.quiet,
-                       args.kinematics_only)
+                       args.kinematics_only, args.result)
     write_and_print(out, args.json,
                     f"accuracy: {out['mocap']} {out['protocol']}, {out['frames']} frames @ {out['fps']:g} fps, "
                     f"ground {out['ground_angle_deg']:.2f} deg off, {out['wall_s']:.0f} s on {out['machine']}")

@@ -103,7 +103,8 @@ def ground_height_m(world_from_camera: np.ndarray, cam: triangulate.CalibratedCa
 
 
 def run_pose2sim(data_dir: Path, camera_name: str, settings, frames: tuple[int, int] | None = None,
-                 run_mediapipe: bool = False, quiet: bool = False, kinematics_only: bool = False) -> dict:
+                 run_mediapipe: bool = False, quiet: bool = False, kinematics_only: bool = False,
+                 result_path=None) -> dict:
     t0 = time.perf_counter()
     data_dir = Path(data_dir)
     cams = triangulate.load_qca(data_dir / CALIB)
@@ -119,7 +120,7 @@ def run_pose2sim(data_dir: Path, camera_name: str, settings, frames: tuple[int, 
     cam = cams[camera_name]
     est = views[camera_name]
     ref = reference_estimates(pts_w, n_views, cam, est.fps, est.image_size)
-    rep, scene, rec_s = reconstruct_and_score(est, settings, est, ref, quiet, kinematics_only)
+    rep, scene, rec_s = reconstruct_and_score(est, settings, est, ref, quiet, kinematics_only, result_path)
     feet = [skeleton.BLAZEPOSE33.index(k) for k in FOOT_KEYPOINTS]
     foot_z = np.nanmin(pts_w[:, feet, 2], axis=1)
     return {
@@ -169,7 +170,7 @@ def run(args) -> int:
     settings = make_settings(args)
     data_dir = args.data_dir if args.data_dir is not None else default_data_dir()
     out = run_pose2sim(data_dir, args.camera, settings, _frames(args.frames), args.run_mediapipe, args.quiet,
-                       args.kinematics_only)
+                       args.kinematics_only, args.result)
     write_and_print(out, args.json,
                     f"pose2sim: {out['camera']}, {out['frames']} frames @ {out['fps']:g} fps, ground "
                     f"{out['ground_angle_deg']:.2f} deg off the vertical, at {_m(out['ground_height_m'])} "

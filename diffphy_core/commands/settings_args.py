@@ -29,6 +29,9 @@ def add(p) -> None:
                    help="windows in order (exactly continuous) or all at once (batched; auto: batched on a GPU)")
     p.add_argument("--contact", choices=("all", "lower", "feet"), default=paper.contact,
                    help="capsules that collide with ground and boxes (fewer is faster)")
+    p.add_argument("--join", choices=("continuous", "soft"), default=paper.join,
+                   help="sequential windows: continuous (each starts at its predecessor's simulated state) or "
+                        "soft (its start may move off it, at a penalty: corrects drift, small jumps at joins)")
     p.add_argument("--dtype", choices=("float64", "float32"), default=paper.dtype,
                    help="precision of the simulation (float32: faster on a GPU)")
     p.add_argument("--max-contacts", type=int, default=paper.max_contacts,
@@ -47,5 +50,5 @@ def settings_from(args):
     if getattr(args, "max_contacts", 0) < 0:
         raise InputError("<command line>", f"--max-contacts must be 0 or more, found {args.max_contacts}.",
                          "pass 0 (keep every contact) or a positive cap.", "max_contacts")
-    fixed = {k: getattr(args, k) for k in ("seed", "mode", "contact", "dtype", "max_contacts") if hasattr(args, k)}
+    fixed = {k: getattr(args, k) for k in ("seed", "mode", "contact", "join", "dtype", "max_contacts") if hasattr(args, k)}
     return dataclasses.replace(PRESETS[args.preset], **fixed, **{k: v for k, v in given.items() if v is not None})
