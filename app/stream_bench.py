@@ -1,16 +1,17 @@
 """`diffphy bench studio`: does the studio stream the improving motion at >= 10 updates per second
 while a reconstruction runs, without slowing the run by more than 10%?
 
-One process: a real studio (viser server + its main loop) on the built-in demo clip, with playback
-on, and a real client, Debian's headless Chromium driven by Playwright. A script injected into the
-page counts, on the wire, the websocket messages that move the physics body ("/phys/" pose
-updates), with their arrival times; the server side counts the motions the view was given and how
-long each improvement waited before it was shown. Reconstructions of the same clip and settings
-alternate: headless (the worker alone, no studio) and pressed from the browser; the slowdown is the
-ratio of their median wall times. During the headless runs the page is closed and playback is off,
-so nothing of the studio runs but its idle loop. The browser's own CPU time is recorded too: on a
-machine without a GPU, Chromium draws WebGL in software on the same cores as the run. The first,
-untimed run compiles.
+One process: a real studio (viser server + its main loop) on the built-in demo clip, playback on.
+`--client chromium` (default) connects Debian's headless Chromium through Playwright; `--client
+none` leaves nobody connected, which isolates the studio's own loop. The rate is counted where the
+frames leave the studio: the frames the view sent with the physics body on them, per second, from
+the first improvement to the end of the run; the latency is how long each improvement waited before
+a frame showed it. (viser's client opens its websocket in a web worker and its messages are
+zstd-compressed, so counting inside the page would mean re-implementing its protocol.)
+Reconstructions of the same clip and settings alternate: headless (no client, playback off) and
+started through the studio's Reconstruct path; the slowdown is the ratio of their median wall
+times. On a machine without a GPU, Chromium draws WebGL in software on the same cores as the run;
+its CPU time is recorded. The first, untimed run compiles.
 """
 from __future__ import annotations
 
@@ -29,39 +30,6 @@ import numpy as np
 CHROMIUM = Path("/usr/bin/chromium")
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking",
          "--disable-component-update", "--disable-sync"]
-#: wraps the page's WebSocket before viser's client opens it: every received message that carries
-#: a "/phys/" scene-node name (a pose of the physics body) is logged with its epoch time, ms
-COUNTER_JS = """
-(() => {
-  const Native = window.WebSocket;
-  const needle = new TextEncoder().encode('/phys/');
-  window.__physTimes = [];
-  window.__allMessages = 0;
-  function has(bytes) {
-    outer: for (let i = 0; i + needle.length <= bytes.length; i++) {
-      for (let j = 0; j < needle.length; j++) if (bytes[i + j] !== needle[j]) continue outer;
-      return true;
-    }
-    return false;
-  }
-  function onData(data, t) {
-    window.__allMessages++;
-    if (typeof data === 'string') { if (data.includes('/phys/')) window.__physTimes.push(t); return; }
-    if (data instanceof ArrayBuffer) { if (has(new Uint8Array(data))) window.__physTimes.push(t); return; }
-    if (data instanceof Blob) data.arrayBuffer().then(b => { if (has(new Uint8Array(b))) window.__physTimes.push(t); });
-  }
-  function Counting(...args) {
-    const ws = new Native(...args);
-    ws.addEventListener('message', ev => onData(ev.data, performance.timeOrigin + performance.now()));
-    return ws;
-  }
-  Counting.prototype = Native.prototype;
-  for (const k of ['CONNECTING', 'OPEN', 'CLOSING', 'CLOSED']) Counting[k] = Native[k];
-  window.WebSocket = Counting;
-})();
-"""
-
-
 def _browser_cpu_s() -> float:
     """CPU seconds (user + system) used so far by every chromium process on this machine."""
     tick = os.sysconf("SC_CLK_TCK")
@@ -95,6 +63,7 @@ class _ShownCounter:
         self.arrived: list[float] = []
         self.shown: list[float] = []
         self.frames = 0
+        self.sent: list[float] = []  # when show_frame sent a frame with the physics body
         self._pending = False
         on_best, show = st._on_best, st.view.show_frame
 
@@ -106,6 +75,8 @@ class _ShownCounter:
         def counted_show(tr, ui, img):
             show(tr, ui, img)
             self.frames += 1
+            if tr.phys_qpos is not None:
+                self.sent.append(time.time())
             if self._pending:
                 self._pending = False
                 self.shown.append(time.time())
@@ -124,7 +95,7 @@ class _ShownCounter:
 
 
 def run_stream_bench(seconds: float = 1.0, iterations: int = 8, basin_steps: int = 1, rounds: int = 2,
-                     port: int = 8476, log=print) -> dict:
+                     port: int = 8476, client: str = "chromium", log=print) -> dict:
     from diffphy_core import synth
     from diffphy_core.bench.accuracy import machine_string
     from diffphy_core.scene import Scene
@@ -133,11 +104,8 @@ def run_stream_bench(seconds: float = 1.0, iterations: int = 8, basin_steps: int
     from .state import RunStatus
     from .worker import ReconstructWorker, RunRequest
 
-    if not CHROMIUM.exists():
-        raise RuntimeError(f"{CHROMIUM} not found: the stream bench needs a real browser "
-                           "(apt-get install -y chromium; pip install playwright)")
-    from playwright.sync_api import sync_playwright
-
+    if client == "chromium" and not CHROMIUM.exists():
+        raise RuntimeError(f"{CHROMIUM} not found: apt-get install -y chromium (and pip install playwright)")
     tmp = Path(tempfile.mkdtemp(prefix="diffphy-stream-"))
     demo = synth.make_demo(tmp / "demo", seed=0, seconds=seconds)
     p = argparse.ArgumentParser()
@@ -166,59 +134,78 @@ def run_stream_bench(seconds: float = 1.0, iterations: int = 8, basin_steps: int
             raise RuntimeError(status.error)
         return status.elapsed_s
 
-    out = {"benchmark": "studio_stream", "machine": machine_string(), "seconds": seconds,
+    class Connected:
+        """The chosen client, connected for one streaming run."""
+
+        def __enter__(self):
+            if client == "chromium":
+                self.page = browser.new_page(viewport={"width": 1280, "height": 800})
+                self.page.goto(url)
+                self.page.get_by_text("Video frame").first.wait_for(timeout=60_000)
+                _wait(lambda: len(server.get_clients()) > 0, 30, "the browser to connect")
+                time.sleep(1.0)  # the initial scene has arrived
+            return self
+
+        def times(self) -> np.ndarray:
+            return np.asarray(counter.sent, float)
+
+        def __exit__(self, *exc):
+            if client == "chromium":
+                self.page.close()
+                _wait(lambda: len(server.get_clients()) == 0, 30, "the browser to disconnect")
+
+    out = {"benchmark": "studio_stream", "machine": machine_string(), "seconds": seconds, "client": client,
            "settings": settings, "rounds": []}
+    pw = browser = None
     try:
         t = time.perf_counter()
         headless()  # compiles (and fills the objective cache both paths use)
         out["compile_run_s"] = time.perf_counter() - t
         log(f"first run (compiles): {out['compile_run_s']:.1f} s")
-        with sync_playwright() as pw:
+        if client == "chromium":
+            from playwright.sync_api import sync_playwright
+
+            pw = sync_playwright().start()
             browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=FLAGS)
-            page = browser.new_page(viewport={"width": 1280, "height": 800})
-            page.add_init_script(COUNTER_JS)
-            for r in range(rounds):
-                st.ui.playing = False
-                page.goto("about:blank")
-                _wait(lambda: len(server.get_clients()) == 0, 30, "the browser to disconnect")
-                b0 = _browser_cpu_s()
-                h = headless()
-                browser_idle = _browser_cpu_s() - b0
-                page.goto(url)
-                page.get_by_text("Video frame").first.wait_for(timeout=60_000)
-                _wait(lambda: len(server.get_clients()) > 0, 30, "the browser to connect")
-                page.get_by_role("tab", name="Reconstruct").click()
+        for r in range(rounds):
+            st.ui.playing = False
+            b0 = _browser_cpu_s()
+            h = headless()
+            browser_idle = _browser_cpu_s() - b0
+            with Connected() as conn:
                 st.ui.playing = True  # the user presses Play: the best motion so far loops at the clip's fps
                 frames0 = counter.frames
                 b0 = _browser_cpu_s()
                 t_press = time.time()
-                page.get_by_role("button", name="Reconstruct").first.click()
+                st._start_run(_NoClientEvent())  # what the Reconstruct button calls
                 _wait(lambda: st.worker.running, 30, "the run to start")
                 st.worker.join()
                 t_end = time.time()
                 browser_cpu = _browser_cpu_s() - b0
                 _wait(lambda: not st.panels.run.disabled, 30, "the run to finish in the studio")
-                run = st.ui.run
-                times = np.asarray(page.evaluate("window.__physTimes"), float) / 1e3
-                win = times[(times >= t_press) & (times <= t_end)]
-                # the rate while the improving motion is on screen: from the first physics pose on
-                span = (t_end - win[0]) if win.size else float("nan")
-                lat = counter.latencies_s(t_press)
-                rec = {"headless_s": h, "studio_s": run.elapsed_s, "slowdown": run.elapsed_s / h - 1.0,
-                       "phys_messages": int(win.size), "stream_s": span,
-                       "updates_per_s": win.size / span if win.size > 1 else 0.0,
-                       "frames_drawn": counter.frames - frames0, "improvements": run.updates,
-                       "latency_median_ms": 1e3 * statistics.median(lat) if lat else None,
-                       "latency_max_ms": 1e3 * max(lat) if lat else None,
-                       "browser_cpu_s": browser_cpu, "browser_cpu_s_headless": browser_idle}
-                out["rounds"].append(rec)
-                log(f"round {r + 1}: headless {h:.1f} s, studio {run.elapsed_s:.1f} s ({100 * rec['slowdown']:+.1f}%); "
-                    f"{rec['updates_per_s']:.1f} physics updates/s reached the browser over {span:.1f} s; "
-                    f"{run.updates} improvements, shown after median {rec['latency_median_ms']:.0f} ms; "
-                    f"the browser used {browser_cpu:.0f} CPU s during the run")
-            out["browser_messages"] = page.evaluate("window.__allMessages")
-            browser.close()
+                st.ui.playing = False
+                times = conn.times()
+            run = st.ui.run
+            win = times[(times >= t_press) & (times <= t_end)]
+            # the rate while the improving motion is on screen: from the first physics pose on
+            span = (t_end - win[0]) if win.size else float("nan")
+            lat = counter.latencies_s(t_press)
+            rec = {"headless_s": h, "studio_s": run.elapsed_s, "slowdown": run.elapsed_s / h - 1.0,
+                   "phys_updates": int(win.size), "stream_s": span,
+                   "updates_per_s": win.size / span if win.size > 1 else 0.0,
+                   "frames_drawn": counter.frames - frames0, "improvements": run.updates,
+                   "latency_median_ms": 1e3 * statistics.median(lat) if lat else None,
+                   "latency_max_ms": 1e3 * max(lat) if lat else None,
+                   "browser_cpu_s": browser_cpu, "browser_cpu_s_headless": browser_idle}
+            out["rounds"].append(rec)
+            log(f"round {r + 1}: headless {h:.1f} s, studio {run.elapsed_s:.1f} s ({100 * rec['slowdown']:+.1f}%); "
+                f"{rec['updates_per_s']:.1f} physics frames/s sent ({client} client) over {span:.1f} s; "
+                f"{run.updates} improvements, shown after median {rec['latency_median_ms'] or float('nan'):.0f} ms"
+                + (f"; the browser used {browser_cpu:.0f} CPU s during the run" if client == "chromium" else ""))
     finally:
+        if browser is not None:
+            browser.close()
+            pw.stop()
         st.worker.cancel()
         st.worker.join(60)
         stop.set()
@@ -227,10 +214,16 @@ def run_stream_bench(seconds: float = 1.0, iterations: int = 8, basin_steps: int
     R = out["rounds"]
     out["updates_per_s"] = statistics.median(r["updates_per_s"] for r in R)
     out["slowdown"] = statistics.median(r["studio_s"] for r in R) / statistics.median(r["headless_s"] for r in R) - 1.0
-    out["targets"] = {"updates_per_s>=10": out["updates_per_s"] >= 10.0, "slowdown<=10%": out["slowdown"] <= 0.10}
-    log(f"studio stream: {out['updates_per_s']:.1f} updates/s (target >= 10), run slowed by "
+    out["targets"] = {"updates_per_s>=10": bool(out["updates_per_s"] >= 10.0), "slowdown<=10%": bool(out["slowdown"] <= 0.10)}
+    log(f"studio stream ({client} client): {out['updates_per_s']:.1f} updates/s (target >= 10), run slowed by "
         f"{100 * out['slowdown']:+.1f}% (target <= 10%) on {out['machine']}")
     return out
+
+
+class _NoClientEvent:
+    """Stands in for a button event with no client (notifications then go to every client)."""
+
+    client = None
 
 
 def register(bsub) -> None:
@@ -240,12 +233,15 @@ def register(bsub) -> None:
     p.add_argument("--basin-steps", type=int, default=1)
     p.add_argument("--rounds", type=int, default=2, help="headless/studio pairs (medians are reported)")
     p.add_argument("--port", type=int, default=8476)
+    p.add_argument("--client", choices=("chromium", "none"), default="chromium",
+                   help="chromium: a real browser draws the stream (in software where there is no GPU); "
+                        "none: nobody connected (the studio's own loop)")
     p.add_argument("--json", type=Path)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    out = run_stream_bench(args.seconds, args.iterations, args.basin_steps, args.rounds, args.port,
+    out = run_stream_bench(args.seconds, args.iterations, args.basin_steps, args.rounds, args.port, args.client,
                            log=lambda s: print(s, flush=True))
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2))

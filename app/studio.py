@@ -29,6 +29,7 @@ from .worker import ReconstructWorker, RunRequest
 
 KEYPOINT_RGB = (40, 220, 90)
 REPROJECTED_RGB = (255, 140, 40)
+STREAM_HZ_DURING_RUN = 12.0  # frames per second the view sends while a reconstruction runs (target >= 10)
 ALREADY_RUNNING = "a reconstruction is already running (started here or in another tab); wait for it or cancel it first."
 
 
@@ -55,6 +56,7 @@ class Studio:
         self.panels = panels.build(server, self.tracks.n_frames, self.ui.fps, self.frames.frame(0), self.exporters)
         self.worker = ReconstructWorker(self.ui.run, self.ui.lock, self._on_best, self._on_done)
         self._last_advance = time.time()
+        self._last_shown = 0.0
         self._run_shown = -1
         self._metrics_text = None
         self._wire()
@@ -448,6 +450,10 @@ class Studio:
     def tick(self) -> None:
         ui, p = self.ui, self.panels
         now = time.time()
+        # while a run computes, frames go out at most STREAM_HZ_DURING_RUN times a second: each costs
+        # the loop (poses, overlay, JPEG) CPU the run needs (`diffphy bench studio --client none`:
+        # +20% at the clip's 30 fps on 2 cores); the playback clock itself keeps the clip's fps
+        frame_due_later = ui.run.running and now - self._last_shown < 1.0 / STREAM_HZ_DURING_RUN
         if ui.playing and now - self._last_advance >= 1.0 / max(ui.fps, 1.0):
             self._last_advance = now
             ui.frame = (ui.frame + 1) % self.tracks.n_frames
@@ -465,7 +471,12 @@ class Studio:
             self.view.set_camera(tr.world_from_camera, tr.est.image_size, tr.est.intrinsics)
             self.view.set_boxes(self.session.edits.boxes, ui.selected_box)
             self.view.set_foot_paths(tr, ui)
+        if frame_dirty and frame_due_later:
+            with ui.lock:
+                ui.frame_dirty = True  # shown at the next allowed tick
+            frame_dirty = False
         if frame_dirty:
+            self._last_shown = now
             img = self._overlay(tr, ui.frame)
             p.image.image = img
             self.view.show_frame(tr, ui, img)
