@@ -67,10 +67,13 @@ class Settings:
 #: windows, 2 x 15, and PD gains five times stiffer (kp 1000, kd 20): with the paper's kp 200 the
 #: stance leg sags under body weight (100 N m is 0.5 rad of tracking error) and the body falls
 #: within a window. On 1 s of clean CMU walk (bench accuracy, 2-core CPU) the first window's loss
-#: after 5 BFGS steps was 9.8 with kp 200 and 1.0 with kp 1000.
+#: after 5 BFGS steps was 9.8 with kp 200 and 1.0 with kp 1000. Soft joins: on 1.83 s of the same
+#: clip (3 windows) MPJPE-G went 186.6 -> 149.9 mm and foot skate 27.3 -> 18.2 % against continuous
+#: joins, every other metric better too (README, Accuracy).
 PRESETS: dict[str, Settings] = {
     "paper": Settings(),
-    "fast": Settings(window_steps=203, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0),
+    "fast": Settings(window_steps=203, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0,
+                     join="soft"),
 }
 #: what `diffphy reconstruct`, the studio and the benches use unless told otherwise: the paper's
 #: constants take hours per clip on a CPU, and on the clean accuracy bench "fast" was also the more

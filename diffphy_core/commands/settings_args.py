@@ -9,6 +9,8 @@ from ..errors import InputError
 #: flag -> Settings field, for the numeric overrides that must be positive
 POSITIVE = {"window_steps": "window-steps", "basin_steps": "basin-steps", "iterations": "iterations",
             "sim_dt_s": "sim-dt", "kp": "kp", "kd": "kd"}
+#: loss weights (>= 0)
+WEIGHTS = {"w_root": "w-root", "w_joint": "w-joint", "w_image": "w-image", "w_limit": "w-limit"}
 
 
 def add(p) -> None:
@@ -24,17 +26,20 @@ def add(p) -> None:
     p.add_argument("--sim-dt", dest="sim_dt_s", type=float, help=f"simulation step, seconds (paper {paper.sim_dt_s})")
     p.add_argument("--kp", type=float, help=f"PD stiffness, N m / rad (paper {paper.kp:g})")
     p.add_argument("--kd", type=float, help=f"PD damping, N m s / rad (paper {paper.kd:g})")
-    p.add_argument("--seed", type=int, default=paper.seed, help="random seed of basin hopping")
-    p.add_argument("--mode", choices=("auto", "sequential", "parallel"), default=paper.mode,
+    for field, flag in WEIGHTS.items():
+        p.add_argument(f"--{flag}", dest=field, type=float,
+                       help=f"weight of the {field[2:]} loss (paper {getattr(paper, field):g})")
+    p.add_argument("--seed", type=int, help="random seed of basin hopping (default 0)")
+    p.add_argument("--mode", choices=("auto", "sequential", "parallel"),
                    help="windows in order (exactly continuous) or all at once (batched; auto: batched on a GPU)")
-    p.add_argument("--contact", choices=("all", "lower", "feet"), default=paper.contact,
+    p.add_argument("--contact", choices=("all", "lower", "feet"),
                    help="capsules that collide with ground and boxes (fewer is faster)")
-    p.add_argument("--join", choices=("continuous", "soft"), default=paper.join,
+    p.add_argument("--join", choices=("continuous", "soft"),
                    help="sequential windows: continuous (each starts at its predecessor's simulated state) or "
                         "soft (its start may move off it, at a penalty: corrects drift, small jumps at joins)")
-    p.add_argument("--dtype", choices=("float64", "float32"), default=paper.dtype,
+    p.add_argument("--dtype", choices=("float64", "float32"),
                    help="precision of the simulation (float32: faster on a GPU)")
-    p.add_argument("--max-contacts", type=int, default=paper.max_contacts,
+    p.add_argument("--max-contacts", type=int,
                    help="deepest contact points the simulation keeps per step (0: all)")
 
 
@@ -47,8 +52,16 @@ def settings_from(args):
         if v is not None and v <= 0:
             raise InputError("<command line>", f"--{POSITIVE[name]} must be positive, found {v}.",
                              "pass a positive number.", name)
-    if getattr(args, "max_contacts", 0) < 0:
+    weights = {k: getattr(args, k, None) for k in WEIGHTS}
+    for name, v in weights.items():
+        if v is not None and v < 0:
+            raise InputError("<command line>", f"--{WEIGHTS[name]} must be 0 or more, found {v}.",
+                             "pass a non-negative weight.", name)
+    given.update({k: v for k, v in weights.items() if v is not None})
+    if (getattr(args, "max_contacts", None) or 0) < 0:
         raise InputError("<command line>", f"--max-contacts must be 0 or more, found {args.max_contacts}.",
                          "pass 0 (keep every contact) or a positive cap.", "max_contacts")
-    fixed = {k: getattr(args, k) for k in ("seed", "mode", "contact", "join", "dtype", "max_contacts") if hasattr(args, k)}
+    # only what was given: a flag left out keeps the preset's value
+    fixed = {k: getattr(args, k) for k in ("seed", "mode", "contact", "join", "dtype", "max_contacts")
+             if getattr(args, k, None) is not None}
     return dataclasses.replace(PRESETS[args.preset], **fixed, **{k: v for k, v in given.items() if v is not None})
