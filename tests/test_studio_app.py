@@ -361,3 +361,35 @@ def test_binds_this_machine_only_by_default_and_warns_when_bound_elsewhere(tmp_p
         finally:
             server.stop()
             auth.require_token(None)
+
+
+def test_frames_go_out_at_most_12_per_second_while_a_run_computes(studio_no_browser):
+    """Playback at 30 fps shows every frame when idle; while a run computes, the view sends at most
+    STREAM_HZ_DURING_RUN frames a second and still follows the playback clock."""
+    st, _ = studio_no_browser
+    shown = []
+    real = st.view.show_frame
+    st.view.show_frame = lambda tr, ui, img: (shown.append((time.time(), ui.frame)), real(tr, ui, img))
+    st.ui.fps, st.ui.playing = 30.0, True
+
+    def play_for(seconds):
+        shown.clear()
+        t0 = time.time()
+        while time.time() - t0 < seconds:
+            st.tick()
+            time.sleep(1 / 120)
+        return list(shown)
+
+    idle = play_for(1.0)
+    st.ui.run.running = True
+    try:
+        busy = play_for(1.5)
+    finally:
+        st.ui.run.running = False
+    assert len(idle) >= 20  # about 30 at 30 fps; a loaded CI core may drop a few
+    assert 10 <= len(busy) <= 1.5 * studio.STREAM_HZ_DURING_RUN + 1, len(busy)
+    gaps = np.diff([t for t, _ in busy])
+    assert gaps.min() >= 1.0 / studio.STREAM_HZ_DURING_RUN - 0.01
+    frames = [f for _, f in busy]
+    # the playback clock ran on at 30 fps between sends (2-3 frames per gap, the 12-frame clip loops)
+    assert all(a != b for a, b in zip(frames, frames[1:])), frames
