@@ -341,6 +341,7 @@ class Checkpoint:
     step_v: np.ndarray
     step_u: np.ndarray
     history: np.ndarray
+    join_jumps_m: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))  # per finished window
 
     def save(self, path) -> None:
         """Write-then-rename, so a kill mid-write leaves the previous checkpoint intact."""
@@ -358,7 +359,8 @@ class Checkpoint:
 
         try:
             with np.load(path, allow_pickle=False) as z:
-                d = {f.name: z[f.name] for f in dataclasses.fields(Checkpoint)}
+                d = {f.name: z[f.name] for f in dataclasses.fields(Checkpoint) if f.name in z.files or
+                     f.default_factory is dataclasses.MISSING}
         except (OSError, ValueError, KeyError) as e:
             raise InputError(str(path), f"not a reconstruction checkpoint ({e}).",
                              "delete it to start the reconstruction from the beginning.") from None
@@ -407,6 +409,7 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
     state_v = np.zeros((T, 54))
     step_q, step_v, step_u = [], [], []
     history: list[float] = []
+    jumps: list[float] = []  # root distance (m) of each window's start from its predecessor's state there
     cancelled = nonfinite = False
     base_q0, base_v0 = setup.kin_qpos_frames[0], setup.kin_qvel_frames[0]
     first = 0
@@ -418,6 +421,7 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
         qpos_frames, state_q, state_v = resume.qpos_frames.copy(), resume.state_q.copy(), resume.state_v.copy()
         step_q, step_v, step_u = [resume.step_q], [resume.step_v], [resume.step_u]
         history = list(resume.history)
+        jumps = list(resume.join_jumps_m)
     stop = plan.starts[first - 1] + plan.frames if first else 0
 
     for wi, start in enumerate(plan.starts):
@@ -490,6 +494,7 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
             nonfinite = True
             break
         qf, vf, _, u, q_before, v_before = (np.asarray(a) if not isinstance(a, dict) else a for a in best["aux"])
+        jumps.append(float(np.linalg.norm(qf[0, :3] - base_q0[:3])) if soft else 0.0)
         # keep this window up to the next window's start (or to its end for the last one)
         stop = plan.starts[wi + 1] if wi + 1 < len(plan.starts) and not cancelled else start + plan.frames
         keep = stop - start
@@ -508,7 +513,7 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
         if on_window is not None:
             on_window(Checkpoint(fingerprint, wi + 1, qpos_frames.copy(), state_q.copy(), state_v.copy(),
                                  np.concatenate(step_q), np.concatenate(step_v), np.concatenate(step_u),
-                                 np.asarray(history)))
+                                 np.asarray(history), np.asarray(jumps)))
     return {
         "plan": plan, "options": obj.options, "model": obj.model,
         "qpos_frames": qpos_frames,
@@ -516,6 +521,7 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
         "qvel_steps": np.concatenate(step_v) if step_v else np.zeros((0, 54)),
         "targets_steps": np.concatenate(step_u) if step_u else np.zeros((0, 16, 3)),
         "loss_history": np.asarray(history), "cancelled": cancelled, "nonfinite": nonfinite,
+        "join_jumps_m": np.asarray(jumps),
         "frames_done": stop + 1 if step_q else 0,
     }
 

@@ -219,5 +219,7 @@ def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_
         bad_frames=setup.bad_frames,
         settings={**dataclasses.asdict(settings), "cancelled": out["cancelled"], "frames_done": out["frames_done"],
                   "stopped": stopped,
+                  # soft joins: how far (mm) each window's start moved off its predecessor's state
+                  "join_jumps_mm": [round(1e3 * float(j), 1) for j in out.get("join_jumps_m", [])],
                   "steps_per_frame": plan.steps_per_frame, "window_frames": plan.frames,
                   "window_starts": plan.starts})

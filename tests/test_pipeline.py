@@ -202,6 +202,11 @@ def test_soft_joins_free_later_windows_start_and_stay_near_the_join(demo_estimat
     assert np.all(np.isfinite(res.qpos_frames))
     starts = res.settings["window_starts"]
     assert len(starts) >= 2
+    jumps = res.settings["join_jumps_mm"]
+    assert len(jumps) == len(starts) and jumps[0] == 0.0 and all(j >= 0 for j in jumps[1:])
+    cont = pipeline.reconstruct(est, settings=dataclasses.replace(soft, join="continuous"), setup=demo_setup,
+                                objective=tiny_objective)
+    assert cont.settings["join_jumps_mm"] == [0.0] * len(starts)
     step = np.linalg.norm(np.diff(res.qpos_frames[:, :3], axis=0), axis=1)  # root motion per frame, m
     for s in starts[1:]:
         assert step[s - 1] < 0.05, (s, step)  # the demo walks ~1 cm per frame; a jump of 5 cm would show
