@@ -68,8 +68,8 @@ class Settings:
 #: stance leg sags under body weight (100 N m is 0.5 rad of tracking error) and the body falls
 #: within a window. On 1 s of clean CMU walk (bench accuracy, 2-core CPU) the first window's loss
 #: after 5 BFGS steps was 9.8 with kp 200 and 1.0 with kp 1000. Soft joins: on 1.83 s of the same
-#: clip (3 windows) MPJPE-G went 186.6 -> 149.9 mm and foot skate 27.3 -> 18.2 % against continuous
-#: joins, every other metric better too (README, Accuracy).
+#: clip (3 windows) MPJPE-G went 186.6 -> 149.9 mm, MPJPE-2d 10.9 -> 8.6 px and foot skate
+#: 27.3 -> 18.2 % against continuous joins; TV rose 0.31 -> 0.43 (README, Accuracy).
 PRESETS: dict[str, Settings] = {
     "paper": Settings(),
     "fast": Settings(window_steps=203, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0,
