@@ -98,11 +98,10 @@ def run_stream_bench(seconds: float = 1.0, iterations: int = 8, basin_steps: int
                      port: int = 8476, client: str = "chromium", log=print) -> dict:
     from diffphy_core import synth
     from diffphy_core.bench.accuracy import machine_string
-    from diffphy_core.scene import Scene
 
     from . import main
     from .state import RunStatus
-    from .worker import ReconstructWorker, RunRequest
+    from .worker import ReconstructWorker
 
     if client == "chromium" and not CHROMIUM.exists():
         raise RuntimeError(f"{CHROMIUM} not found: apt-get install -y chromium (and pip install playwright)")
@@ -120,15 +119,10 @@ def run_stream_bench(seconds: float = 1.0, iterations: int = 8, basin_steps: int
     loop.start()
     counter = _ShownCounter(st)
 
-    def request():
-        tr = st.tracks
-        return RunRequest(est=st.session.load_estimates(), scene=Scene(world_from_camera=tr.world_from_camera,
-                          boxes=list(st.session.edits.boxes)), body=tr.body, settings=dict(st.session.edits.settings))
-
     def headless() -> float:
         status = RunStatus()
         w = ReconstructWorker(status, threading.RLock(), lambda q: None, lambda r, e: None)
-        w.start(request())
+        w.start(st.run_request())
         w.join()
         if status.error:
             raise RuntimeError(status.error)

@@ -315,18 +315,21 @@ class Studio:
         if self.worker.running:
             self.notify(ev.client, "Already running", ALREADY_RUNNING, "yellow")
             return
-        tr = self.tracks
-        scene = Scene(world_from_camera=tr.world_from_camera, boxes=list(self.session.edits.boxes))
         ckpt = self.session.folder / "results" / "checkpoint.npz"
         ckpt.parent.mkdir(parents=True, exist_ok=True)
         # a run killed with the studio goes on from its last finished window when restarted unedited
-        req = RunRequest(est=self.session.load_estimates(), scene=scene, body=tr.body,
-                         settings=dict(self.session.edits.settings), checkpoint=ckpt)
-        if not self.worker.start(req):  # another tab's press got there between the check and here
+        if not self.worker.start(self.run_request(checkpoint=ckpt)):  # another tab's press got there between the check and here
             self.notify(ev.client, "Already running", ALREADY_RUNNING, "yellow")
             return
         self.panels.cancel.disabled = False
         self.panels.run.disabled = True
+
+    def run_request(self, checkpoint=None) -> RunRequest:
+        """What a press of Reconstruct runs: the project's estimates, ground, boxes, body and settings."""
+        tr = self.tracks
+        scene = Scene(world_from_camera=tr.world_from_camera, boxes=list(self.session.edits.boxes))
+        return RunRequest(est=self.session.load_estimates(), scene=scene, body=tr.body,
+                          settings=dict(self.session.edits.settings), checkpoint=checkpoint)
 
     def _on_best(self, qpos: np.ndarray) -> None:
         with self.ui.lock:

@@ -105,8 +105,7 @@ class ReconstructWorker:
                                        + f" in {elapsed:.1f} s")
                 if getattr(result, "settings", {}).get("stopped"):
                     self.status.message += "; " + result.settings["stopped"]
-                jumps = getattr(result, "settings", {}).get("join_jumps_mm") or []
-                if jumps and max(jumps) > 20.0:
-                    self.status.message += (f"; the body jumps {max(jumps):.0f} mm at a window join "
-                                            "(Advanced: more iterations make it smaller)")
+                jump = pipeline.join_jump_warning(getattr(result, "settings", {}))
+                if jump:
+                    self.status.message += "; " + jump
         self._on_done(result, error)

@@ -155,6 +155,21 @@ def _settle_initial_height(setup: Setup) -> Setup:
     return setup
 
 
+#: a soft join that moves the root further than this (mm) is reported: the body visibly jumps there
+JOIN_JUMP_WARN_MM = 20.0
+
+
+def join_jump_warning(result_settings: dict) -> str:
+    """One line about the largest soft-join jump of a result (its settings dict), or "" when every
+    join moved the body by JOIN_JUMP_WARN_MM or less."""
+    jumps = result_settings.get("join_jumps_mm") or []
+    if not jumps or max(jumps) <= JOIN_JUMP_WARN_MM:
+        return ""
+    k = int(np.argmax(jumps))
+    return (f"window {k + 1} starts {jumps[k]:.0f} mm from where window {k} left the body (soft join), so the "
+            "motion jumps there; more iterations make it smaller, --join continuous forbids it")
+
+
 def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_mod.BodyShape | None = None,
                 settings: Settings = Settings(), progress: Callable[[Progress], None] | None = None,
                 cancel: Callable[[], bool] | None = None, setup: Setup | None = None,

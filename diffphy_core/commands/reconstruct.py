@@ -6,12 +6,7 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from . import settings_args
-
-#: a soft join that moves the root further than this is reported (the body visibly jumps)
-JUMP_WARN_MM = 20.0
 
 
 def register(sub) -> None:
@@ -100,12 +95,9 @@ def run(args) -> int:
     sys.stderr.write("\n")
     if res.settings.get("stopped"):
         print(f"warning: {res.settings['stopped']}", file=sys.stderr)
-    jumps = res.settings.get("join_jumps_mm") or []
-    if jumps and max(jumps) > JUMP_WARN_MM:
-        k = int(np.argmax(jumps))
-        print(f"warning: window {k + 1} starts {jumps[k]:.0f} mm from where window {k} left the body (soft join); "
-              "the motion jumps there. --join continuous forbids jumps; more --iterations make them smaller.",
-              file=sys.stderr)
+    jump = pipeline.join_jump_warning(res.settings)
+    if jump:
+        print(f"warning: {jump}", file=sys.stderr)
     res.save(out / "result.npz")
     ckpt.unlink(missing_ok=True)  # the result holds everything now; a stale checkpoint would mislead --resume
     rep = metrics.report(res, est, ref)
