@@ -7,6 +7,13 @@ ankles, exploding gradients). So we give `solve` a `jax` whose `lax.while_loop` 
 fixed-trip `_while_loop_scan` (a scan that turns into no-ops once the convergence test passes):
 the forward result is the stock one, and reverse mode works. This touches private MJX code, which
 is why pyproject pins mujoco-mjx.
+
+`loop="select"` replaces those scans' `lax.cond` (and the line search's, which calls
+`_while_loop_scan` itself) by computing every trip and keeping the old value with `jnp.where` once
+the loop has converged. Same result; no conditional. On a GPU each `lax.cond` copies its predicate
+to the host and waits, and a step of our body ran 20 of them (4 solver trips, 4 line-search trips
+each): that sync, not arithmetic, set the per-step time there (bench speed, README). On a CPU a
+branch is cheap and skipping converged trips saves work, so "cond" stays the CPU default.
 """
 from __future__ import annotations
 
@@ -21,11 +28,32 @@ with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx  # noqa: F401
     from mujoco.mjx._src import solver as _solver
 
-_state = {"iterations": 4, "installed": False}
+_state = {"iterations": 4, "installed": False, "loop": "cond"}
+_STOCK_SCAN = _solver._while_loop_scan
+LOOPS = ("cond", "select")
+
+
+def _select_while_loop_scan(cond_fun, body_fun, init_val, max_iter):
+    """`_while_loop_scan` without a branch: every trip runs body_fun, and jnp.where keeps the old
+    value once cond_fun has turned false (so the result equals the stock loop's)."""
+    import jax.numpy as jnp
+
+    def trip(carry, _):
+        val, active = carry
+        nxt = body_fun(val)
+        val = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), nxt, val)
+        return (val, active & cond_fun(val)), None
+
+    return jax.lax.scan(trip, (init_val, cond_fun(init_val)), None, length=max_iter)[0][0]
+
+
+def _loop_scan(cond_fun, body_fun, init_val, max_iter):
+    impl = _select_while_loop_scan if _state["loop"] == "select" else _STOCK_SCAN
+    return impl(cond_fun, body_fun, init_val, max_iter)
 
 
 def _fixed_trip_while_loop(cond_fun, body_fun, init_val):
-    return _solver._while_loop_scan(cond_fun, body_fun, init_val, _state["iterations"])
+    return _loop_scan(cond_fun, body_fun, init_val, _state["iterations"])
 
 
 class _LaxShim(types.SimpleNamespace):
@@ -38,17 +66,23 @@ class _JaxShim(types.SimpleNamespace):
         return getattr(jax, name)
 
 
-def install(iterations: int) -> None:
-    """Route solve's while_loop through a fixed-trip scan of `iterations` trips.
+def install(iterations: int, loop: str = "cond") -> None:
+    """Route solve's while_loop through a fixed-trip scan of `iterations` trips, and both that
+    scan and the line search's through `loop` ("cond": MJX's own; "select": branch-free).
 
-    Call before tracing a function that steps MJX (the trip count is read at trace time).
+    Call before tracing a function that steps MJX (both are read at trace time).
     """
+    if loop not in LOOPS:
+        raise ValueError(f"solver loop {loop!r} is not one of {LOOPS}")
     _state["iterations"] = int(iterations)
+    _state["loop"] = loop
     if not _state["installed"]:
         _solver.jax = _JaxShim(lax=_LaxShim(while_loop=_fixed_trip_while_loop))
+        _solver._while_loop_scan = _loop_scan
         _state["installed"] = True
 
 
 def uninstall() -> None:
     _solver.jax = jax
+    _solver._while_loop_scan = _STOCK_SCAN
     _state["installed"] = False

@@ -40,6 +40,10 @@ class SimOptions:
     # ---- speed knobs of the MJX rollout (MjxRollout); defaults keep the original behaviour
     dtype: str = "float64"  # "float32": the rollout runs in single precision (inputs/outputs cast)
     remat_every: int = 1  # jax.checkpoint a block of this many steps; 0 = no checkpoint (memory grows with S)
+    # how the solver's fixed-trip loops skip converged trips (mjx_solver.LOOPS): "cond" branches,
+    # "select" computes every trip and keeps the converged value (no host sync on a GPU); "auto":
+    # "select" on a GPU, "cond" elsewhere
+    solver_loop: str = "auto"
 
 
 def build_spec(body: BodyShape, scene: Scene, options: SimOptions):
@@ -138,7 +142,8 @@ class MjxRollout:
         self.options = options
         self.model = model
         self._iterations = options.solver_iterations
-        mjx_solver.install(options.solver_iterations)
+        self._loop = resolve_solver_loop(options.solver_loop)
+        mjx_solver.install(options.solver_iterations, self._loop)
         self.mx = mjx.put_model(model)
         self._dtype = np.dtype(options.dtype)
         if self._dtype != np.float64:
@@ -166,7 +171,7 @@ class MjxRollout:
 
         from . import mjx_solver
 
-        mjx_solver.install(self._iterations)  # trip count is read while tracing
+        mjx_solver.install(self._iterations, self._loop)  # both are read while tracing
         mx, mjx, kp, dt = self.mx, self._mjx, self.options.kp, self._dtype
         d0 = mjx.make_data(mx)
         if dt != np.float64:
@@ -184,6 +189,19 @@ class MjxRollout:
 
         state0 = (qpos0, qvel0, d0.qacc_warmstart)
         return _scan_steps(step, state0, targets, self._remat_every)
+
+
+def resolve_solver_loop(loop: str) -> str:
+    """SimOptions.solver_loop with "auto" decided for the default JAX backend."""
+    import jax
+
+    from . import mjx_solver
+
+    if loop == "auto":
+        return "select" if jax.default_backend() == "gpu" else "cond"
+    if loop not in mjx_solver.LOOPS:
+        raise ValueError(f"SimOptions.solver_loop: {loop!r} is not one of auto, {', '.join(mjx_solver.LOOPS)}")
+    return loop
 
 
 def _scan_steps(step, state0, xs, remat_every: int):

@@ -45,7 +45,11 @@ def _swing_targets(S, dt_s):
 LEAN = dict(dtype="float32", remat_every=0, max_contacts=12)
 
 
-@pytest.mark.parametrize("speed", [{}, LEAN], ids=["stock", "lean"])
+#: the GPU's branch-free solver loops (mjx_solver: jnp.where instead of lax.cond), forced on here
+SELECT = dict(solver_loop="select")
+
+
+@pytest.mark.parametrize("speed", [{}, LEAN, SELECT], ids=["stock", "lean", "select"])
 def test_mjx_matches_mujoco_c(standing, speed):
     import dataclasses
 
@@ -162,8 +166,8 @@ def _rollout_loss(roll, q0, u):
     return jnp.sum(qp[:, :3] ** 2) + jnp.sum(qp[:, 7:] ** 2) + 1e-3 * jnp.sum(qv ** 2)
 
 
-@pytest.mark.parametrize("speed,rtol", [(dict(remat_every=7), 1e-4), (LEAN, 3e-2)],
-                         ids=["remat_blocks", "lean"])
+@pytest.mark.parametrize("speed,rtol", [(dict(remat_every=7), 1e-4), (LEAN, 3e-2), (SELECT, 1e-4)],
+                         ids=["remat_blocks", "lean", "select"])
 def test_speed_options_gradient_matches_float64_finite_differences(standing, speed, rtol):
     """Directional derivative of a 40-step rollout loss (feet on the ground) along a PD-target
     direction: autodiff with the speed options vs central differences of the stock float64 rollout.
@@ -194,3 +198,5 @@ def test_bad_speed_options_name_the_field(standing):
         sim.MjxRollout(model, sim.SimOptions(dtype="float16"))
     with pytest.raises(ValueError, match="max_contacts"):
         sim.build_model(b, scene, sim.SimOptions(max_contacts=-1))
+    with pytest.raises(ValueError, match="SimOptions.solver_loop"):
+        sim.MjxRollout(model, sim.SimOptions(solver_loop="while"))
