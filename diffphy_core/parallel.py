@@ -1,8 +1,11 @@
 """All windows of a clip optimised at once (the GPU path): one batched loss + gradient (vmap over
 windows) with a continuity penalty that ties each window's initial state to its predecessor's state
-at the join, one BFGS over all variables, basin hopping on the total. A final forward replay starts
-every window from its predecessor's simulated state, so the stitched motion is again one continuous
-simulation.
+at the join, one BFGS over all variables, basin hopping on the total. The final forward replay
+follows Settings.join: "soft" keeps each window's own optimised initial state (the motion the
+optimiser scored; the penalty keeps the jump at each join small, and join_jumps_m reports it);
+"continuous" starts every window from its predecessor's simulated state, one continuous simulation
+whose later windows drift from what was optimised (on the GPU, 4 s of Bandai walk after 5 BFGS
+steps: MPJPE-G 1117 mm, the body fell; README, GPU).
 
 On a CPU the sequential path (optimize.optimize) is as fast and exactly continuous; on a GPU the
 batch costs about as much as one window (DESIGN.md: latency-bound), so this is W times faster.
@@ -56,6 +59,16 @@ class JointObjective:
         return float(f), np.asarray(g), aux
 
 
+def joint_objective(obj, plan: WindowPlan) -> JointObjective:
+    """The compiled JointObjective of this window objective and window layout, kept on obj so that
+    a second run of the same clip (the studio's next press) does not compile again."""
+    key = tuple(plan.starts)
+    cache = obj.__dict__.setdefault("_joint_objectives", {})
+    if key not in cache:
+        cache[key] = JointObjective(obj, plan)
+    return cache[key]
+
+
 def optimize_parallel(setup, settings: Settings, progress: Callable[[Progress], None] | None = None,
                       cancel: Callable[[], bool] | None = None):
     """Same contract and return value as optimize.optimize."""
@@ -63,7 +76,7 @@ def optimize_parallel(setup, settings: Settings, progress: Callable[[Progress], 
     plan = plan_windows(T, setup.fps, settings)
     obj = cached_objective(setup, settings, plan)
     W = len(plan.starts)
-    joint = JointObjective(obj, plan)
+    joint = joint_objective(obj, plan)
     per = [_window_args(setup, plan, s, setup.kin_qpos_frames[s], setup.kin_qvel_frames[s], True) for s in plan.starts]
     bargs = tuple(np.stack([a[i] for a in per]) for i in range(len(per[0])))
     n = obj.n_vars
@@ -116,21 +129,20 @@ def optimize_parallel(setup, settings: Settings, progress: Callable[[Progress], 
     except Cancelled:
         cancelled = True
 
-    # replay: window k starts from window k-1's simulated state at the join (exact continuity)
+    # replay: soft joins keep each window's optimised start; continuous joins start window k from
+    # window k-1's simulated state at the join
+    soft = settings.join == "soft"
     X = best["x"].reshape(W, n)
+    jumps: list[float] = []
     nstep = plan.steps_per_frame
     qpos_frames = setup.kin_qpos_frames.copy()
     step_q, step_v, step_u = [], [], []
     q0, v0 = None, None
     for k, s in enumerate(plan.starts):
-        if k == 0:
-            args = per[0]
-            x = X[0]
-        else:
-            args = _window_args(setup, plan, s, q0, v0, False)
-            x = X[k]
-        _, aux = obj.value(x, args)
+        args = per[k] if (k == 0 or soft) else _window_args(setup, plan, s, q0, v0, False)
+        _, aux = obj.value(X[k], args)
         qf, vf, _, u, qb, vb = (np.asarray(a) if not isinstance(a, dict) else a for a in aux)
+        jumps.append(float(np.linalg.norm(qf[0, :3] - q0[:3])) if (k and soft) else 0.0)
         stop = plan.starts[k + 1] if k + 1 < W else s + plan.frames
         keep = stop - s
         qpos_frames[s: stop + 1] = qf[: keep + 1]
@@ -145,5 +157,5 @@ def optimize_parallel(setup, settings: Settings, progress: Callable[[Progress], 
         "plan": plan, "options": obj.options, "model": obj.model, "qpos_frames": qpos_frames,
         "qpos_steps": np.concatenate(step_q), "qvel_steps": np.concatenate(step_v),
         "targets_steps": np.concatenate(step_u), "loss_history": np.asarray(hist), "cancelled": cancelled,
-        "frames_done": T,
+        "frames_done": T, "join_jumps_m": np.asarray(jumps),
     }

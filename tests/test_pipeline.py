@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from diffphy_core import metrics, pipeline
+from diffphy_core import metrics, optimize, pipeline
 from diffphy_core.errors import InputError
 
 
@@ -83,18 +83,34 @@ def test_estimator_joint_rotations_seed_the_retargeting(demo_dir):
     assert err(with_rot) < 0.03
 
 
-def test_parallel_mode_batches_windows_and_stays_continuous(demo_setup, demo_estimates, tiny_settings,
-                                                            tiny_objective):
-    """The GPU path on the CPU: all windows in one batched objective, then replayed in order."""
-    settings = dataclasses.replace(tiny_settings, mode="parallel", basin_steps=1)
+@pytest.mark.parametrize("join", ["continuous", "soft"])
+def test_parallel_mode_batches_windows_and_replays_by_join(demo_setup, demo_estimates, tiny_settings,
+                                                           tiny_objective, join):
+    """The GPU path on the CPU: all windows in one batched objective, then replayed in order:
+    continuous joins as one simulation, soft joins from each window's optimised start, with the
+    jump the stitched per-step track shows at each join reported."""
+    settings = dataclasses.replace(tiny_settings, mode="parallel", basin_steps=1, join=join)
     seen = []
     res = pipeline.reconstruct(demo_estimates.slice(0, demo_setup.n_frames), settings=settings,
                                setup=demo_setup, progress=seen.append)
     assert np.isfinite(res.qpos_frames).all()
     assert seen[-1].best_loss < 0.9 * seen[0].best_loss
+    n = res.settings["steps_per_frame"]
+    assert res.qpos_steps.shape[0] == (res.n_frames - 1) * n
     step = np.linalg.norm(np.diff(res.qpos_steps[:, :3], axis=0), axis=1)
-    assert step.max() < 0.02  # the replay is one continuous simulation
-    assert res.qpos_steps.shape[0] == (res.n_frames - 1) * res.settings["steps_per_frame"]
+    jumps_mm = res.settings["join_jumps_mm"]
+    plan = optimize.plan_windows(demo_setup.n_frames, demo_setup.fps, settings)
+    assert len(jumps_mm) == len(plan.starts) >= 2 and jumps_mm[0] == 0.0
+    if join == "continuous":
+        assert step.max() < 0.02 and max(jumps_mm) == 0.0  # one continuous simulation
+    else:
+        joins = [s * n - 1 for s in plan.starts[1:]]  # the step into each window's first state
+        inside = np.delete(step, joins)
+        assert inside.max() < 0.02
+        # the track's displacement across each join is the reported jump plus at most one step's motion
+        for k, i in enumerate(joins, start=1):
+            assert abs(1e3 * step[i] - jumps_mm[k]) <= 1e3 * inside.max() + 0.1, (k, step[i], jumps_mm[k])
+        assert max(jumps_mm) > 0.0  # the optimiser did move the later windows' starts
 
 
 class _Killed(Exception):
