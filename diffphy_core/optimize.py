@@ -63,17 +63,22 @@ class Settings:
 
 
 #: named settings. "paper": the paper's constants (1 ms steps, 960-step windows, 5 basins x 50
-#: BFGS iterations, kp 200 / kd 5; hours per clip on a 2-core CPU). "fast": 5 ms steps, ~1 s
-#: windows, 2 x 15, and PD gains five times stiffer (kp 1000, kd 20): with the paper's kp 200 the
-#: stance leg sags under body weight (100 N m is 0.5 rad of tracking error) and the body falls
-#: within a window. On 1 s of clean CMU walk (bench accuracy, 2-core CPU) the first window's loss
-#: after 5 BFGS steps was 9.8 with kp 200 and 1.0 with kp 1000. Soft joins: on 1.83 s of the same
-#: clip (3 windows) MPJPE-G went 186.6 -> 149.9 mm, MPJPE-2d 10.9 -> 8.6 px and foot skate
-#: 27.3 -> 18.2 % against continuous joins; TV rose 0.31 -> 0.43 (README, Accuracy).
+#: BFGS iterations, kp 200 / kd 5; hours per clip on a 2-core CPU). "fast": 5 ms steps, ~0.5 s
+#: windows, 2 x 15, PD gains five times stiffer, a 10x root weight and soft joins. Each measured on
+#: clean mocap (bench accuracy, 2-core CPU; README, Accuracy):
+#: - kp 1000 / kd 20: with the paper's kp 200 the stance leg sags under body weight (100 N m is
+#:   0.5 rad of tracking error) and the body falls within a window; on 1 s of CMU walk the first
+#:   window's loss after 5 BFGS steps was 9.8 with kp 200 and 1.0 with kp 1000.
+#: - soft joins: on 1.83 s of CMU walk (1 s windows) MPJPE-G 186.6 -> 149.9 mm against continuous.
+#: - 101-step windows (14 frames, 0.47 s at 30 fps) instead of 203: the body has half as long to drift from the mocap
+#:   before the next window re-anchors it; same clip 149.9 -> 62.1 mm, in about the same time.
+#: - w_root 100 instead of the paper's 10: the 2D term (px^2 x 0.01) otherwise outweighs a
+#:   decimetre of root error; 62.1 -> 38.5 mm there, and 689.2 -> 47.2 mm on 4 s of Bandai walk
+#:   (where 203-step windows let the body fall). TV and foot skate stay above the input's.
 PRESETS: dict[str, Settings] = {
     "paper": Settings(),
-    "fast": Settings(window_steps=203, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0,
-                     join="soft"),
+    "fast": Settings(window_steps=101, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0,
+                     w_root=100.0, join="soft"),
 }
 #: what `diffphy reconstruct`, the studio and the benches use unless told otherwise: the paper's
 #: constants take hours per clip on a CPU, and on the clean accuracy bench "fast" was also the more

@@ -53,8 +53,8 @@ def test_settings_flags_default_to_the_default_preset_and_override_fields():
     assert s == dataclasses.replace(optimize.PRESETS["paper"], kp=300.0, sim_dt_s=0.002, dtype="float32",
                                     max_contacts=8, mode="parallel")
     # a flag left out keeps the preset's value (fast joins windows softly, paper continuously)
-    assert settings_args.settings_from(p.parse_args(["--w-root", "100"])) == dataclasses.replace(
-        optimize.PRESETS["fast"], w_root=100.0)
+    assert settings_args.settings_from(p.parse_args(["--w-root", "30"])) == dataclasses.replace(
+        optimize.PRESETS["fast"], w_root=30.0)
     assert settings_args.settings_from(p.parse_args(["--join", "continuous"])).join == "continuous"
     assert settings_args.settings_from(p.parse_args(["--preset", "paper"])).join == "continuous"
     with pytest.raises(InputError, match="--w-image must be 0 or more"):

@@ -186,7 +186,7 @@ def test_worker_refuses_a_second_run_and_cancels(monkeypatch):
 
     shown = optimize.PRESETS[optimize.DEFAULT_PRESET]
     assert seen["settings"] == dataclasses.replace(shown, iterations=2)
-    assert seen["settings"].window_steps == 203 and seen["settings"].kp == 1000.0
+    assert seen["settings"].window_steps == 101 and seen["settings"].kp == 1000.0
 
 
 def test_video_without_estimates_is_refused(tmp_path):

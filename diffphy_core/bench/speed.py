@@ -40,9 +40,10 @@ def _peak_rss_mb() -> float:
 def _with_sim_options(obj, options):
     """Point a WindowObjective at other simulation options before its first trace.
 
-    WindowObjective derives its SimOptions from Settings, which has no field for the MJX speed knobs
-    (optimize.py belongs to the optimiser); its loss reads `obj.rollout` when jit traces it, so
-    swapping model and rollout here is enough for the benchmark."""
+    WindowObjective derives its SimOptions from Settings, which carries only the knobs a user picks
+    per run (dtype, max_contacts); the others (remat_every, ls_iterations, solver_loop) are
+    benchmark choices. Its loss reads `obj.rollout` when jit traces it, so swapping model and
+    rollout here is enough."""
     from .. import sim
 
     obj.options = options
@@ -106,6 +107,7 @@ def run_speed(window_steps: int = 960, sim_dt_s: float = 0.001, batches=(1, 8, 6
         obj = _with_sim_options(WindowObjective(setup, settings, plan),
                                 dataclasses.replace(base.options, **sim_overrides))
     out["sim_options"] = dataclasses_asdict(obj.options)
+    out["solver_loop"] = sim.resolve_solver_loop(obj.options.solver_loop)  # what "auto" became here
     args = _window_args(setup, plan, 0, setup.kin_qpos_frames[0], setup.kin_qvel_frames[0], True)
     x = np.zeros(obj.n_vars)
     targets = np.asarray(obj.value(x, args)[1][3])  # the per-step PD targets of this window
@@ -263,6 +265,8 @@ def register(bsub) -> None:
     g.add_argument("--remat-every", type=int, help="steps per jax.checkpoint block (0: none)")
     g.add_argument("--max-contacts", type=int, help="deepest contact points MJX keeps per step (0: all)")
     g.add_argument("--ls-iterations", type=int, help="line-search trips per solver iteration")
+    g.add_argument("--solver-loop", choices=("auto", "cond", "select"),
+                   help="solver loops: cond (branch), select (branch-free; the GPU default), auto")
     g.add_argument("--lean", action="store_true",
                    help="the recommended CPU set: " + ", ".join(f"{k}={v}" for k, v in LEAN.items()))
     p.add_argument("--step-accuracy", default="", metavar="DTS",
@@ -274,7 +278,7 @@ def register(bsub) -> None:
 def run(args) -> int:
     batches = tuple(int(b) for b in args.batches.split(",") if b)
     over = dict(LEAN) if args.lean else {}
-    for k in ("dtype", "remat_every", "max_contacts", "ls_iterations"):
+    for k in ("dtype", "remat_every", "max_contacts", "ls_iterations", "solver_loop"):
         if getattr(args, k) is not None:
             over[k] = getattr(args, k)
     out = run_speed(args.window_steps, args.sim_dt, batches, args.repeats, log=lambda s: print(s, flush=True),
