@@ -7,7 +7,7 @@ optimiser scored; the penalty keeps the jump at each join small, and join_jumps_
 whose later windows drift from what was optimised (on the GPU, 4 s of Bandai walk after 5 BFGS
 steps: MPJPE-G 1117 mm, the body fell; README, GPU).
 
-On a CPU the sequential path (optimize.optimize) is as fast and exactly continuous; on a GPU the
+On a CPU the sequential path (optimize.optimize) evaluates one window at a time; on a GPU the
 batch costs about as much as one window (DESIGN.md: latency-bound), so this is W times faster.
 """
 from __future__ import annotations
