@@ -10,10 +10,12 @@ is why pyproject pins mujoco-mjx.
 
 `loop="select"` replaces those scans' `lax.cond` (and the line search's, which calls
 `_while_loop_scan` itself) by computing every trip and keeping the old value with `jnp.where` once
-the loop has converged. Same result; no conditional. On a GPU each `lax.cond` copies its predicate
-to the host and waits, and a step of our body ran 20 of them (4 solver trips, 4 line-search trips
-each): that sync, not arithmetic, set the per-step time there (bench speed, README). On a CPU a
-branch is cheap and skipping converged trips saves work, so "cond" stays the CPU default.
+the loop has converged. Same result; no conditional. On a GPU each `lax.cond` waits for its
+predicate on the host, and a step of our body runs 20 of them (4 solver trips, 4 line-search trips
+each). On one H100 "select" made a 203-step window's loss + gradient 1.24x faster (README, Speed);
+the rest of the per-step time is the step's many small kernels. On the 2-core CPU one run gave
+0.91 s (cond) and 0.80 s (select), within that machine's noise, so MJX's own "cond" stays the CPU
+default until a longer measurement says otherwise.
 """
 from __future__ import annotations
 

@@ -70,8 +70,9 @@ class Settings:
 #:   0.5 rad of tracking error) and the body falls within a window; on 1 s of CMU walk the first
 #:   window's loss after 5 BFGS steps was 9.8 with kp 200 and 1.0 with kp 1000.
 #: - soft joins: on 1.83 s of CMU walk (1 s windows) MPJPE-G 186.6 -> 149.9 mm against continuous.
-#: - 101-step windows (14 frames, 0.47 s at 30 fps) instead of 203: the body has half as long to drift from the mocap
-#:   before the next window re-anchors it; same clip 149.9 -> 62.1 mm, in about the same time.
+#: - 101-step windows (14 frames, 0.47 s at 30 fps) instead of 203: the body has half as long to
+#:   drift from the mocap before the next window re-anchors it; same clip 149.9 -> 62.1 mm, in
+#:   about the same time.
 #: - w_root 100 instead of the paper's 10: the 2D term (px^2 x 0.01) otherwise outweighs a
 #:   decimetre of root error; 62.1 -> 38.5 mm there, and 689.2 -> 47.2 mm on 4 s of Bandai walk
 #:   (where 203-step windows let the body fall). TV and foot skate stay above the input's.
