@@ -11,7 +11,8 @@ from diffphy_core import optimize
 
 #: advanced settings shown as number fields (name -> (step, min)); defaults come from optimize.Settings
 ADVANCED_FIELDS = {
-    "window_steps": (10, 10), "basin_steps": (1, 1), "iterations": (1, 1), "sim_dt_s": (0.0005, 0.0005),
+    "window_steps": (10, 10), "basin_steps": (1, 1), "basin_candidates": (1, 1),
+    "line_search_trials": (1, 1), "iterations": (1, 1), "sim_dt_s": (0.0005, 0.0005),
     "kp": (10.0, 0.0), "kd": (0.5, 0.0), "w_root": (0.1, 0.0), "w_joint": (0.01, 0.0),
     "w_image": (0.001, 0.0), "w_limit": (0.001, 0.0), "seed": (1, 0),
 }

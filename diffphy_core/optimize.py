@@ -8,22 +8,23 @@ Each window covers F frames (window_steps rounded to whole frames). Variables pe
   - initial-state offsets: root position (3, m), root and joint rotations (3 + 48, rad), and
     velocities (54) from the kinematic pose and its finite-difference velocity.
 Windows run in order; window k > 0 starts from the simulated state of window k-1 at its first frame
-(its initial state is not a variable), so the stitched motion is one continuous simulation with
-no seam. Overlapping windows give each window a look-ahead past the join.
-Local search: BFGS with a backtracking line search (`bfgs_armijo`; scipy's Wolfe search stalls on the
-contact kinks); global: basin hopping with the Metropolis criterion (own loop, so progress
-and cancel reach every evaluation).
+(continuous joins: its initial state is not a variable, one continuous simulation with no seam;
+soft joins: it may move off that state at a penalty). Overlapping windows give each window a
+look-ahead past the join.
+Local search: BFGS with a backtracking line search (`bfgs`; scipy's Wolfe search stalls on the
+contact kinks); global: basin hopping with the Metropolis criterion (`basin`, own loop, so progress
+and cancel reach every evaluation). Several basin candidates and line-search trial points can go to
+the objective in one batched call (Settings.basin_candidates, line_search_trials; for a GPU).
 """
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from typing import Callable
 
 import numpy as np
 
-from . import quat, skeleton
+from . import basin, quat, skeleton
 from .errors import Cancelled
 from .losses import LossWeights
 
@@ -46,6 +47,10 @@ class Settings:
     seed: int = 0
     basin_stepsize_rad: float = 0.05  # std of the basin-hopping perturbation of the PD targets
     basin_temperature: float = 0.05  # Metropolis temperature, relative to the current loss
+    # local searches run together in one batched call per step (basin.basin_hopping): on a GPU K
+    # searches cost about one, so basin_steps = K takes the time of one search
+    basin_candidates: int = 1
+    line_search_trials: int = 1  # step lengths of each line search evaluated per batched call
     solver_iterations: int = 4
     max_line_search_evals: int = 20  # evaluations without an accepted BFGS step that end a local search
     contact: str = "all"  # capsules that collide with the world: all, lower, feet (body.CONTACT_SETS)
@@ -113,11 +118,6 @@ class Progress:
     best_loss: float  # best loss of this window so far
     qpos_frames: np.ndarray | None  # (T, 71) best motion so far for the whole clip (kinematic past it)
     elapsed_s: float = 0.0
-
-
-class _LineSearchStalled(Exception):
-    """A BFGS line search spent max_line_search_evals without an accepted step: on the contact
-    objective's kinks that means the local search is done (scipy would keep trying for minutes)."""
 
 
 @dataclasses.dataclass
@@ -200,6 +200,22 @@ class WindowObjective:
         self._vg = jax.jit(jax.value_and_grad(window_loss, has_aux=True))
         self._fwd = jax.jit(window_loss)
         self._batched_vg = None
+        self._rows_vg = None
+
+    def value_and_grad_rows(self, X, args):
+        """Loss, gradient and per-frame states at M points of one window (vmap, args shared):
+        X (M, n_vars) -> (f (M,), g (M, n_vars), qpos_frames (M, F+1, 71)), numpy. A new M
+        compiles anew, so callers keep M fixed (basin.batch_rows)."""
+        import jax
+
+        if self._rows_vg is None:
+            def one(x, *a):
+                (f, aux), g = jax.value_and_grad(self._loss_fn, has_aux=True)(x, *a)
+                return f, g, aux[0]
+
+            self._rows_vg = jax.jit(jax.vmap(one, in_axes=(0,) + (None,) * 8))
+        f, g, qf = self._rows_vg(X, *args)
+        return np.asarray(f), np.asarray(g), np.asarray(qf)
 
     def batched_value_and_grad(self, X, batched_args):
         """Loss and gradient of B independent problems at once (vmap): X (B, n_vars), every arg with a
@@ -219,88 +235,6 @@ class WindowObjective:
         return float(f), aux
 
 
-def bfgs_armijo(fun, x0: np.ndarray, max_iter: int, callback=None, first_step: float = 0.05,
-                shrink: float = 0.3, max_tries: int = 6, c1: float = 1e-4):
-    """BFGS with a backtracking (Armijo) line search, in the limited-memory two-loop form with every
-    pair of the search kept (so it is BFGS with H0 = (s.y / y.y) I, at O(n k) memory).
-
-    fun(x) -> (f, g). The first step moves the largest variable by `first_step` along -g; later
-    steps try the quasi-Newton step 1 and shrink it until f falls by c1 * alpha * g.d. Pairs with
-    s.y <= 0 (a contact kink) are not stored. Why not scipy's BFGS: its Wolfe line search also asks
-    for a curvature condition that the contact objective's kinks rarely meet, and on 1 s of mocap it
-    spent 20 evaluations on one step without accepting any (2-core CPU, about 5 minutes).
-    Returns (x, f) of the last accepted point; stops after max_iter steps or when no step of
-    max_tries lowers f."""
-    x = np.array(x0, np.float64)
-    f, g = fun(x)
-    S: list[np.ndarray] = []
-    Y: list[np.ndarray] = []
-    for _ in range(max_iter):
-        if not S:
-            gmax = float(np.max(np.abs(g)))
-            if not np.isfinite(gmax) or gmax == 0.0:
-                break
-            d = -g * (first_step / gmax)
-        else:
-            q = g.copy()
-            alphas = []
-            for s_, y_ in zip(reversed(S), reversed(Y)):
-                a = (s_ @ q) / (y_ @ s_)
-                alphas.append(a)
-                q -= a * y_
-            q *= (S[-1] @ Y[-1]) / (Y[-1] @ Y[-1])
-            for (s_, y_), a in zip(zip(S, Y), reversed(alphas)):
-                q += (a - (y_ @ q) / (y_ @ s_)) * s_
-            d = -q
-        gd = float(g @ d)
-        if not gd < 0:  # not a descent direction: forget the curvature pairs, go down the gradient
-            S, Y = [], []
-            continue
-        step = 1.0
-        for _ in range(max_tries):
-            x_new = x + step * d
-            f_new, g_new = fun(x_new)
-            if f_new <= f + c1 * step * gd:
-                break
-            step *= shrink
-        else:
-            break
-        s_, y_ = x_new - x, g_new - g
-        if s_ @ y_ > 1e-12 * (np.linalg.norm(s_) * np.linalg.norm(y_) + 1e-300):
-            S.append(s_)
-            Y.append(y_)
-        x, f, g = x_new, f_new, g_new
-        if callback is not None:
-            callback(x)
-    return x, float(f)
-
-
-def local_search(fun, x_start, settings: Settings, callback, counters: dict, basin_best: dict):
-    """One basin's local search: `bfgs_armijo` from x_start for settings.iterations steps. A search
-    that spends max_line_search_evals evaluations without a step ends at the best point the basin
-    evaluated. Returns (x, f)."""
-    counters["since_iter"] = 0
-    basin_best.update(f=math.inf, x=x_start)
-    try:
-        x, f = bfgs_armijo(fun, x_start, settings.iterations, callback)
-    except _LineSearchStalled:
-        return basin_best["x"], basin_best["f"]
-    if basin_best["f"] < f:  # a rejected trial point that was better than the last accepted one
-        return basin_best["x"], basin_best["f"]
-    return x, f
-
-
-def metropolis_accept(f_new: float, f_cur: float, settings: Settings, rng: np.random.Generator) -> bool:
-    """Basin hopping's Metropolis rule: always take an improvement, a worse basin with probability
-    exp(-(f_new - f_cur) / T), T relative to the current loss."""
-    if f_new < f_cur:
-        return True
-    if not np.isfinite(f_cur):
-        return True
-    T_b = settings.basin_temperature * max(abs(f_cur), 1e-9)
-    return bool(rng.random() < math.exp(-(f_new - f_cur) / T_b))
-
-
 _OBJECTIVES: dict = {}
 
 
@@ -318,6 +252,12 @@ def cached_objective(setup, settings: Settings, plan: WindowPlan) -> WindowObjec
             _OBJECTIVES.pop(next(iter(_OBJECTIVES)))
         _OBJECTIVES[key] = WindowObjective(setup, settings, plan)
     return _OBJECTIVES[key]
+
+
+def _single(obj: WindowObjective, x, args):
+    """basin.Evaluator's one-row call: (f, g, per-frame qpos, the rollout aux)."""
+    f, g, aux = obj.value_and_grad(x, args)
+    return f, g, aux[0], aux
 
 
 def _window_args(setup, plan: WindowPlan, start: int, base_q0, base_v0, free_init: bool, join_weight: float = 0.0):
@@ -439,61 +379,41 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
         if wi > 0:
             base_q0, base_v0 = state_q[start], state_v[start]
         args = _window_args(setup, plan, start, base_q0, base_v0, free, 1.0 if soft else 0.0)
-        best = {"f": math.inf, "x": np.zeros(obj.n_vars), "aux": None}
-        counters = {"evals": 0, "basin": 0, "iter": 0, "since_iter": 0}
-        basin_best = {"f": math.inf, "x": None}
+        counters = {"basin": 0, "iter": 0}
 
-        def fun(x):
-            if cancel is not None and cancel():
-                raise Cancelled()
-            if counters["since_iter"] >= settings.max_line_search_evals:
-                raise _LineSearchStalled()
-            f, g, aux = obj.value_and_grad(x, args)
-            g = np.array(g)
-            counters["evals"] += 1
-            counters["since_iter"] += 1
-            if not (np.isfinite(f) and np.all(np.isfinite(g))):
-                # a NaN rollout: reject the point (the line search backs off) and keep going
-                return 1e12, np.zeros_like(x)
-            if not free:
-                g[obj.n_knot:] = 0.0
-            if f < basin_best["f"]:
-                basin_best.update(f=f, x=x.copy())
-            if f < best["f"]:
-                best.update(f=f, x=x.copy(), aux=aux)
-                if progress is not None:
-                    qf = np.asarray(aux[0])
-                    cur = qpos_frames.copy()
-                    cur[start: start + plan.frames + 1] = qf
-                    progress(Progress(wi, len(plan.starts), counters["basin"], counters["iter"], counters["evals"],
-                                      f, best["f"], cur, time.time() - t0))
-            return f, g
+        def on_best(ev):
+            if progress is not None:
+                cur = qpos_frames.copy()
+                cur[start: start + plan.frames + 1] = ev.best_frames
+                progress(Progress(wi, len(plan.starts), counters["basin"], counters["iter"], ev.evaluations,
+                                  ev.best_f, ev.best_f, cur, time.time() - t0))
 
-        def cb(*_):
-            counters["iter"] += 1
-            counters["since_iter"] = 0
-            history.append(best["f"])
+        def on_step(basin_index, steps_taken):
+            counters["basin"], counters["iter"] = basin_index, steps_taken
+            history.append(ev.best_f)
 
-        x_cur = np.zeros(obj.n_vars)
-        f_cur = math.inf
+        def perturb(x, rng):
+            x = x.copy()
+            x[: obj.n_knot] += rng.normal(0, settings.basin_stepsize_rad, obj.n_knot)
+            if free:
+                x[obj.n_knot:] += rng.normal(0, 0.1 * settings.basin_stepsize_rad, 108)
+            return x
+
+        mask = None
+        if not free:
+            mask = np.ones(obj.n_vars)
+            mask[obj.n_knot:] = 0.0
+        ev = basin.Evaluator(lambda x: _single(obj, x, args), lambda X: obj.value_and_grad_rows(X, args),
+                             basin.batch_rows(settings), cancel, on_best, mask)
         try:
-            for b in range(max(1, settings.basin_steps)):
-                counters["basin"], counters["iter"] = b, 0
-                if b == 0:
-                    x_start = x_cur
-                else:
-                    x_start = x_cur.copy()
-                    x_start[: obj.n_knot] += rng.normal(0, settings.basin_stepsize_rad, obj.n_knot)
-                    if free:
-                        x_start[obj.n_knot:] += rng.normal(0, 0.1 * settings.basin_stepsize_rad, 108)
-                x_new, f_new = local_search(fun, x_start, settings, cb, counters, basin_best)
-                if metropolis_accept(f_new, f_cur, settings, rng):
-                    x_cur, f_cur = x_new, f_new
+            basin.basin_hopping(ev, np.zeros(obj.n_vars), settings, rng, perturb, on_step)
         except Cancelled:
             cancelled = True
-        if best["aux"] is None:  # cancelled before the first evaluation: simulate the start point
-            f, aux = obj.value(np.zeros(obj.n_vars), args)
-            best.update(f=f, aux=aux)
+        best = {"f": ev.best_f, "aux": ev.best_aux}
+        if best["aux"] is None:
+            # a batched search keeps no rollouts; before the first evaluation (cancelled), the start point
+            f, aux = obj.value(ev.best_x if ev.best_x is not None else np.zeros(obj.n_vars), args)
+            best.update(f=f if ev.best_x is None else ev.best_f, aux=aux)
         if not np.isfinite(best["f"]):
             # every point of this window simulated to NaN/inf: keep the finished windows (the rest of
             # the clip stays kinematic, as after a cancel) and say so, rather than go on from NaN
@@ -512,7 +432,7 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
         step_v.append(v_before[: keep * n])
         step_u.append(u[: keep * n])
         if progress is not None:
-            progress(Progress(wi, len(plan.starts), counters["basin"], counters["iter"], counters["evals"],
+            progress(Progress(wi, len(plan.starts), counters["basin"], counters["iter"], ev.evaluations,
                               best["f"], best["f"], qpos_frames.copy(), time.time() - t0))
         if cancelled:
             break

@@ -12,15 +12,15 @@ batch costs about as much as one window (DESIGN.md: latency-bound), so this is W
 """
 from __future__ import annotations
 
-import math
 import time
 from typing import Callable
 
 import numpy as np
 
+from . import basin
 from .errors import Cancelled
-from .optimize import (JOIN_POSE_WEIGHT, JOIN_VEL_WEIGHT, Progress, Settings, WindowPlan, _LineSearchStalled,
-                       _window_args, cached_objective, local_search, metropolis_accept, plan_windows)
+from .optimize import (JOIN_POSE_WEIGHT, JOIN_VEL_WEIGHT, Progress, Settings, WindowPlan, _window_args,
+                       cached_objective, plan_windows)
 
 
 class JointObjective:
@@ -52,11 +52,27 @@ class JointObjective:
                 total = total + JOIN_POSE_WEIGHT * (dp + dr) + JOIN_VEL_WEIGHT * dv
             return total, (f, qf, vf)
 
+        self._joint = joint
         self._vg = jax.jit(jax.value_and_grad(joint, has_aux=True))
+        self._rows_vg = None
 
     def __call__(self, X, bargs):
         (f, aux), g = self._vg(X, *bargs)
         return float(f), np.asarray(g), aux
+
+    def rows(self, X, bargs):
+        """M points of the whole clip at once: X (M, W, n) -> (f (M,), g (M, W, n), per-frame qpos
+        (M, W, F+1, 71)), numpy. Compiles once per M (basin.batch_rows)."""
+        import jax
+
+        if self._rows_vg is None:
+            def one(x, *a):
+                (f, aux), g = jax.value_and_grad(self._joint, has_aux=True)(x, *a)
+                return f, g, aux[1]
+
+            self._rows_vg = jax.jit(jax.vmap(one, in_axes=(0,) + (None,) * 8))
+        f, g, qf = self._rows_vg(X, *bargs)
+        return np.asarray(f), np.asarray(g), np.asarray(qf)
 
 
 def joint_objective(obj, plan: WindowPlan) -> JointObjective:
@@ -82,52 +98,44 @@ def optimize_parallel(setup, settings: Settings, progress: Callable[[Progress], 
     n = obj.n_vars
     rng = np.random.default_rng(settings.seed)
     t0 = time.time()
-    best = {"f": math.inf, "x": np.zeros(W * n)}
     hist: list[float] = []
-    counters = {"evals": 0, "basin": 0, "iter": 0, "since_iter": 0}
-    basin_best = {"f": math.inf, "x": None}
+    counters = {"basin": 0, "iter": 0}
 
-    def fun(x):
-        if cancel is not None and cancel():
-            raise Cancelled()
-        if counters["since_iter"] >= settings.max_line_search_evals:
-            raise _LineSearchStalled()
+    def stitched(frames):
+        cur = setup.kin_qpos_frames.copy()
+        for k, s in enumerate(plan.starts):
+            cur[s: s + plan.frames + 1] = frames[k]
+        return cur
+
+    def on_best(ev):
+        if progress is not None:
+            progress(Progress(0, 1, counters["basin"], counters["iter"], ev.evaluations, ev.best_f, ev.best_f,
+                              stitched(ev.best_frames), time.time() - t0))
+
+    def on_step(basin_index, steps_taken):
+        counters["basin"], counters["iter"] = basin_index, steps_taken
+        hist.append(ev.best_f)
+
+    def perturb(x, rng):
+        x = x.copy()
+        x.reshape(W, n)[:, : obj.n_knot] += rng.normal(0, settings.basin_stepsize_rad, (W, obj.n_knot))
+        return x
+
+    def single(x):
         f, g, aux = joint(x.reshape(W, n), bargs)
-        counters["evals"] += 1
-        counters["since_iter"] += 1
-        if not (np.isfinite(f) and np.all(np.isfinite(g))):
-            return 1e12, np.zeros_like(x)
-        if f < basin_best["f"]:
-            basin_best.update(f=f, x=x.copy())
-        if f < best["f"]:
-            best.update(f=f, x=x.copy())
-            if progress is not None:
-                qf = np.asarray(aux[1])
-                cur = setup.kin_qpos_frames.copy()
-                for k, s in enumerate(plan.starts):
-                    cur[s: s + plan.frames + 1] = qf[k]
-                progress(Progress(0, 1, counters["basin"], counters["iter"], counters["evals"], f, f, cur,
-                                  time.time() - t0))
-        return f, np.array(g).reshape(-1)
+        return f, g.reshape(-1), np.asarray(aux[1]), None
 
-    def cb(*_):
-        counters["iter"] += 1
-        counters["since_iter"] = 0
-        hist.append(best["f"])
+    def rows(X):
+        f, g, qf = joint.rows(X.reshape(len(X), W, n), bargs)
+        return f, g.reshape(len(X), -1), qf
 
-    x_cur, f_cur = np.zeros(W * n), math.inf
+    ev = basin.Evaluator(single, rows, basin.batch_rows(settings), cancel, on_best)
     cancelled = False
     try:
-        for b in range(max(1, settings.basin_steps)):
-            counters["basin"], counters["iter"] = b, 0
-            x0 = x_cur.copy()
-            if b:
-                x0.reshape(W, n)[:, : obj.n_knot] += rng.normal(0, settings.basin_stepsize_rad, (W, obj.n_knot))
-            x_new, f_new = local_search(fun, x0, settings, cb, counters, basin_best)
-            if metropolis_accept(f_new, f_cur, settings, rng):
-                x_cur, f_cur = x_new, f_new
+        basin.basin_hopping(ev, np.zeros(W * n), settings, rng, perturb, on_step)
     except Cancelled:
         cancelled = True
+    best = {"f": ev.best_f, "x": ev.best_x if ev.best_x is not None else np.zeros(W * n)}
 
     # replay: soft joins keep each window's optimised start; continuous joins start window k from
     # window k-1's simulated state at the join
@@ -151,7 +159,7 @@ def optimize_parallel(setup, settings: Settings, progress: Callable[[Progress], 
         step_u.append(u[: keep * nstep])
         q0, v0 = qf[keep], vf[keep]
     if progress is not None:
-        progress(Progress(0, 1, counters["basin"], counters["iter"], counters["evals"], best["f"], best["f"],
+        progress(Progress(0, 1, counters["basin"], counters["iter"], ev.evaluations, best["f"], best["f"],
                           qpos_frames.copy(), time.time() - t0))
     return {
         "plan": plan, "options": obj.options, "model": obj.model, "qpos_frames": qpos_frames,

@@ -83,13 +83,15 @@ def test_estimator_joint_rotations_seed_the_retargeting(demo_dir):
     assert err(with_rot) < 0.03
 
 
-@pytest.mark.parametrize("join", ["continuous", "soft"])
+@pytest.mark.parametrize("join,candidates", [("continuous", 1), ("soft", 1), ("soft", 2)])
 def test_parallel_mode_batches_windows_and_replays_by_join(demo_setup, demo_estimates, tiny_settings,
-                                                           tiny_objective, join):
-    """The GPU path on the CPU: all windows in one batched objective, then replayed in order:
-    continuous joins as one simulation, soft joins from each window's optimised start, with the
-    jump the stitched per-step track shows at each join reported."""
-    settings = dataclasses.replace(tiny_settings, mode="parallel", basin_steps=1, join=join)
+                                                           tiny_objective, join, candidates):
+    """The GPU path on the CPU: all windows in one batched objective (and with 2 basin candidates,
+    2 whole-clip points per call), then replayed in order: continuous joins as one simulation, soft
+    joins from each window's optimised start, with the jump the stitched per-step track shows at
+    each join reported."""
+    settings = dataclasses.replace(tiny_settings, mode="parallel", basin_steps=candidates, join=join,
+                                   basin_candidates=candidates)
     seen = []
     res = pipeline.reconstruct(demo_estimates.slice(0, demo_setup.n_frames), settings=settings,
                                setup=demo_setup, progress=seen.append)
@@ -111,6 +113,34 @@ def test_parallel_mode_batches_windows_and_replays_by_join(demo_setup, demo_esti
         for k, i in enumerate(joins, start=1):
             assert abs(1e3 * step[i] - jumps_mm[k]) <= 1e3 * inside.max() + 0.1, (k, step[i], jumps_mm[k])
         assert max(jumps_mm) > 0.0  # the optimiser did move the later windows' starts
+
+
+def test_batched_rows_equal_single_evaluations_and_a_batched_run_descends(demo_setup, demo_estimates,
+                                                                         tiny_settings, tiny_objective):
+    """The vmapped objective (the GPU's basin candidates and trial points) gives, row by row, the
+    loss, gradient and frames of one evaluation at a time; a run with 2 candidates x 2 trial points
+    per call does both local searches in one round and lowers the loss."""
+    obj = tiny_objective
+    plan = obj.plan
+    args = optimize._window_args(demo_setup, plan, 0, demo_setup.kin_qpos_frames[0], demo_setup.kin_qvel_frames[0],
+                                 True)
+    X = np.random.default_rng(0).normal(0, 0.02, (4, obj.n_vars))
+    f, g, qf = obj.value_and_grad_rows(X, args)
+    for i in range(4):
+        fi, gi, aux = obj.value_and_grad(X[i], args)
+        assert abs(f[i] - fi) <= 1e-9 * abs(fi)
+        np.testing.assert_allclose(g[i], gi, rtol=1e-7, atol=1e-9 * np.abs(gi).max())
+        np.testing.assert_allclose(qf[i], np.asarray(aux[0]), atol=1e-9)
+    settings = dataclasses.replace(tiny_settings, basin_steps=2, basin_candidates=2, line_search_trials=2,
+                                   mode="sequential")
+    seen = []
+    res = pipeline.reconstruct(demo_estimates.slice(0, demo_setup.n_frames), settings=settings,
+                               setup=demo_setup, progress=seen.append)
+    assert np.isfinite(res.qpos_frames).all()
+    first = [p for p in seen if p.window == 0]
+    assert first[-1].best_loss < 0.9 * first[0].best_loss
+    assert {p.basin for p in seen} == {0}  # both searches in the first round
+    assert max(p.iteration for p in first) > settings.iterations  # steps of both searches counted
 
 
 class _Killed(Exception):

@@ -91,9 +91,14 @@ def reconstruct_and_score(est, settings, estimates_2d, reference, quiet: bool = 
     """
     pipeline = _require("diffphy_core.pipeline", "the benchmark")
 
+    seen = {"first_s": None}
+
     def progress(p):
+        # compile time shows as the wait for the first evaluation; evaluations count points (rows)
+        if seen["first_s"] is None:
+            seen["first_s"] = p.elapsed_s
         if not quiet:
-            print(f"\rwindow {p.window + 1}/{p.n_windows} basin {p.basin + 1} it {p.iteration} "
+            print(f"\rwindow {p.window + 1}/{p.n_windows} basin {p.basin + 1} it {p.iteration} ev {p.evaluations} "
                   f"loss {p.best_loss:.4g} ({p.elapsed_s:.0f} s)   ", end="", file=sys.stderr, flush=True)
 
     t0 = time.perf_counter()
@@ -108,7 +113,9 @@ def reconstruct_and_score(est, settings, estimates_2d, reference, quiet: bool = 
         print(file=sys.stderr)
     if result_path is not None:
         res.save(result_path)
-    return metrics.report(res, estimates=estimates_2d, reference=reference), res.scene, time.perf_counter() - t0
+    rep = metrics.report(res, estimates=estimates_2d, reference=reference)
+    rep["first_evaluation_s"] = seen["first_s"]
+    return rep, res.scene, time.perf_counter() - t0
 
 
 def up_angle_deg(world_from_camera: np.ndarray, true_up_in_camera: np.ndarray) -> float:

@@ -8,7 +8,8 @@ from ..errors import InputError
 
 #: flag -> Settings field, for the numeric overrides that must be positive
 POSITIVE = {"window_steps": "window-steps", "basin_steps": "basin-steps", "iterations": "iterations",
-            "sim_dt_s": "sim-dt", "kp": "kp", "kd": "kd"}
+            "sim_dt_s": "sim-dt", "kp": "kp", "kd": "kd", "basin_candidates": "basin-candidates",
+            "line_search_trials": "line-search-trials"}
 #: loss weights (>= 0)
 WEIGHTS = {"w_root": "w-root", "w_joint": "w-joint", "w_image": "w-image", "w_limit": "w-limit"}
 
@@ -22,6 +23,11 @@ def add(p) -> None:
                         "kp 1000 / kd 20; paper: 1 ms steps, 960-step windows, 5 x 50, kp 200 / kd 5 (hours on a CPU)")
     p.add_argument("--window-steps", type=int, help=f"simulation steps per window (paper {paper.window_steps})")
     p.add_argument("--basin-steps", type=int, help=f"local searches per window (paper {paper.basin_steps})")
+    p.add_argument("--basin-candidates", type=int,
+                   help="local searches run together in one batched call (default 1; on a GPU K cost about "
+                        "one, so --basin-steps K --basin-candidates K takes the time of one search)")
+    p.add_argument("--line-search-trials", type=int,
+                   help="step lengths of each line search evaluated per batched call (default 1; for a GPU)")
     p.add_argument("--iterations", type=int, help=f"BFGS iterations per local search (paper {paper.iterations})")
     p.add_argument("--sim-dt", dest="sim_dt_s", type=float, help=f"simulation step, seconds (paper {paper.sim_dt_s})")
     p.add_argument("--kp", type=float, help=f"PD stiffness, N m / rad (paper {paper.kp:g})")

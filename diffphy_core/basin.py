@@ -1,0 +1,106 @@
+"""Basin hopping over BFGS local searches (paper §3.6), one search at a time or several batched.
+
+settings.basin_steps local searches in all. They run in rounds of settings.basin_candidates: the
+first search starts from x0 unperturbed, every other from the current basin perturbed, and a round's
+searches run together (`bfgs.bfgs_batched`, settings.line_search_trials step lengths per call).
+The round's lowest result then meets the Metropolis rule. With one candidate this is classic
+basin hopping, each search starting from the last accepted basin; with K candidates a round
+explores K perturbations of one basin in the time of one search on a GPU (latency-bound), so
+basin_steps = K takes one round.
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+
+from .bfgs import bfgs_batched
+
+
+def metropolis_accept(f_new: float, f_cur: float, temperature: float, rng: np.random.Generator) -> bool:
+    """Always take an improvement, a worse basin with probability exp(-(f_new - f_cur) / T), with
+    T = temperature x |f_cur| (relative, so one setting fits losses of any scale)."""
+    if f_new < f_cur or not np.isfinite(f_cur):
+        return True
+    T_b = temperature * max(abs(f_cur), 1e-9)
+    return bool(rng.random() < math.exp(-(f_new - f_cur) / T_b))
+
+
+def batch_rows(settings) -> int:
+    """Rows of the largest call a search of these settings makes: candidates x trial points."""
+    return max(1, settings.basin_candidates) * max(1, settings.line_search_trials)
+
+
+def basin_hopping(evaluate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], x0: np.ndarray, settings,
+                  rng: np.random.Generator, perturb: Callable[[np.ndarray, np.random.Generator], np.ndarray],
+                  on_step: Callable[[int, int], None] | None = None):
+    """Run the rounds. evaluate(X (m, n)) -> (f (m,), g (m, n)), m <= batch_rows(settings);
+    perturb(x, rng) -> a new start near x. on_step(first basin of the round, BFGS steps taken in
+    the round over all its searches) follows every accepted step. Returns (x, f) of the basin
+    accepted last."""
+    K = max(1, settings.basin_candidates)
+    total = max(1, settings.basin_steps)
+    x_cur, f_cur = np.array(x0, np.float64), math.inf
+    b = 0
+    while b < total:
+        k = min(K, total - b)
+        starts = np.stack([x_cur.copy() if b + c == 0 else perturb(x_cur, rng) for c in range(k)])
+        taken = [0]
+
+        def step(*_, first=b):
+            taken[0] += 1
+            if on_step is not None:
+                on_step(first, taken[0])
+
+        X, F = bfgs_batched(evaluate, starts, settings.iterations, settings.line_search_trials, step,
+                            max_evals_without_step=settings.max_line_search_evals)
+        i = int(np.argmin(F))
+        if metropolis_accept(float(F[i]), f_cur, settings.basin_temperature, rng):
+            x_cur, f_cur = X[i], float(F[i])
+        b += k
+    return x_cur, f_cur
+
+
+class Evaluator:
+    """The objective as basin_hopping calls it.
+
+    single(x) -> (f, g, frames, aux) serves calls of one row when M == 1; rows(X (M, n)) -> (f (M,),
+    g (M, n), frames (M, ...)) serves the rest, padded to M rows so that the batched function
+    compiles once. cancel() is asked before each call. A row whose f or g is not finite (a NaN
+    rollout) comes back as f = 1e12, g = 0, so the line search backs off. grad_mask (n,) zeroes
+    gradient entries of fixed variables. Keeps the lowest point seen (best_f, best_x, its frames,
+    and aux when a single call found it) and calls on_best(self) on each new lowest."""
+
+    def __init__(self, single, rows, M: int, cancel=None, on_best=None, grad_mask=None):
+        self.single, self.rows, self.M = single, rows, M
+        self.cancel, self.on_best, self.grad_mask = cancel, on_best, grad_mask
+        self.evaluations = 0
+        self.best_f, self.best_x, self.best_frames, self.best_aux = math.inf, None, None, None
+
+    def __call__(self, X: np.ndarray):
+        from .errors import Cancelled
+
+        if self.cancel is not None and self.cancel():
+            raise Cancelled()
+        m = len(X)
+        if self.M == 1 and m == 1:
+            f, g, frames, aux = self.single(X[0])
+            F, G, FR, AUX = np.array([f]), np.array(g)[None], [frames], [aux]
+        else:
+            pad = np.concatenate([X, np.repeat(X[-1:], self.M - m, 0)]) if m < self.M else X
+            F, G, FR = self.rows(pad)
+            F, G, AUX = np.array(F[:m], np.float64), np.array(G[:m], np.float64), [None] * m
+        self.evaluations += m
+        for i in range(m):
+            if not (np.isfinite(F[i]) and np.all(np.isfinite(G[i]))):
+                F[i], G[i] = 1e12, 0.0
+                continue
+            if self.grad_mask is not None:
+                G[i] *= self.grad_mask
+            if F[i] < self.best_f:
+                self.best_f, self.best_x = float(F[i]), np.array(X[i])
+                self.best_frames, self.best_aux = np.asarray(FR[i]), AUX[i]
+                if self.on_best is not None:
+                    self.on_best(self)
+        return F, G
