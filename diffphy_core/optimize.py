@@ -140,10 +140,16 @@ def plan_windows(n_frames: int, fps: float, settings: Settings) -> WindowPlan:
     return WindowPlan(n, dt, F, starts)
 
 
-class WindowObjective:
-    """Compiled loss + gradient of one window; reused for every window of a clip (same shapes)."""
+class WindowKernel:
+    """The jitted loss + gradient of one window layout, shared by every setup whose model has the
+    same structure (joints, capsules, boxes) under the same settings.
 
-    def __init__(self, setup, settings: Settings, plan: WindowPlan):
+    What depends on the person and the camera (the MJX model's numbers: capsule sizes, masses,
+    inertias; bone and landmark offsets; camera pose and intrinsics) is an argument, `consts`, not
+    a constant baked into the program: a new clip reuses the compiled code in memory, and its
+    program text, hence its persistent-cache key, is the same as the last clip's."""
+
+    def __init__(self, model, options, settings: Settings, plan: WindowPlan):
         import jax
         import jax.numpy as jnp
 
@@ -151,22 +157,17 @@ class WindowObjective:
         from . import losses, sim
 
         jax.config.update("jax_enable_x64", True)
-        self.setup, self.settings, self.plan = setup, settings, plan
-        self.options = sim.SimOptions(dt_s=plan.dt_s, kp=settings.kp, kd=settings.kd,
-                                      solver_iterations=settings.solver_iterations, contact=settings.contact,
-                                      dtype=settings.dtype, max_contacts=settings.max_contacts)
-        self.model = sim.build_model(setup.body, setup.scene, self.options)
-        self.rollout = sim.MjxRollout(self.model, self.options)
+        self.options, self.plan = options, plan
+        self.rollout = sim.MjxRollout(model, options)
+        self.treedef = jax.tree_util.tree_structure(self.rollout.mx)
         F, n = plan.frames, plan.steps_per_frame
         self.n_knot = (F + 1) * 48
         self.n_vars = self.n_knot + 108
-        shape = setup.body
         limits = jnp.asarray(skeleton.joint_limits_array())
-        cfw = jnp.asarray(setup.scene.camera_from_world)
-        K = jnp.asarray(setup.intrinsics)
         w = settings.weights()
 
-        def window_loss(x, base_q0, base_v0, free_init, kin_q, kp2d, conf, mask, join_weight):
+        def window_loss(x, base_q0, base_v0, free_init, kin_q, kp2d, conf, mask, join_weight, consts):
+            mx, offsets, landmark_offsets, cfw, K = consts
             xk = x[: self.n_knot].reshape(F + 1, 16, 3)
             xi = x[self.n_knot:] * free_init
             dq, dv = xi[:54], xi[54:]
@@ -177,10 +178,11 @@ class WindowObjective:
             v0 = base_v0 + dv
             knots = quat.log(kin_q[:, 7:].reshape(F + 1, 16, 4)) + xk
             u = sim.interpolate_knots(knots, n)
-            qp, qv = self.rollout.rollout(q0, v0, u)
+            qp, qv = self.rollout.rollout(q0, v0, u, mx)
             qf = jnp.concatenate([q0[None], qp[n - 1:: n]], 0)
             vf = jnp.concatenate([v0[None], qv[n - 1:: n]], 0)
             jq = qf[:, 7:].reshape(F + 1, 16, 4)
+            shape = _Offsets(offsets, landmark_offsets)
             _, _, lm = body_mod.forward_kinematics(shape, qf[:, :3], qf[:, 3:7], jq)
             rot_sim = jnp.concatenate([qf[:, 3:7][:, None], jq], 1)
             rot_kin = jnp.concatenate([kin_q[:, 3:7][:, None], kin_q[:, 7:].reshape(F + 1, 16, 4)], 1)
@@ -196,11 +198,82 @@ class WindowObjective:
             join = JOIN_POSE_WEIGHT * jnp.sum(dq ** 2) + JOIN_VEL_WEIGHT * jnp.sum(dv ** 2)
             return losses.total_loss(terms, w) + join_weight * join, (qf, vf, terms, u, q_before, v_before)
 
-        self._loss_fn = window_loss
-        self._vg = jax.jit(jax.value_and_grad(window_loss, has_aux=True))
-        self._fwd = jax.jit(window_loss)
-        self._batched_vg = None
-        self._rows_vg = None
+        self.loss_fn = window_loss
+        self.vg = jax.jit(jax.value_and_grad(window_loss, has_aux=True))
+        self.fwd = jax.jit(window_loss)
+        self.simulate = jax.jit(self.rollout.rollout)
+        self.batched_vg = None
+        self.rows_vg = None
+        self.joints: dict = {}  # parallel.JointObjective per window layout
+
+    def model_constants(self, model, setup):
+        """consts for a model of this structure and its setup; None if the structure differs."""
+        import jax
+        import jax.numpy as jnp
+        from mujoco import mjx
+
+        from . import sim
+
+        mx = mjx.put_model(model)
+        # MJX keeps geom bounding radii for height fields as static (trace-time) data; with no height
+        # field they are never read, and taking the template's keeps the program the same
+        mx = mx.replace(_impl=mx._impl.replace(geom_rbound_hfield=self.rollout.mx._impl.geom_rbound_hfield))
+        if np.dtype(self.options.dtype) != np.float64:
+            mx = sim._cast_floats(mx, np.dtype(self.options.dtype))
+        if jax.tree_util.tree_structure(mx) != self.treedef:
+            return None
+        return (mx, jnp.asarray(setup.body.offsets_m), jnp.asarray(setup.body.landmark_offsets_m),
+                jnp.asarray(setup.scene.camera_from_world), jnp.asarray(setup.intrinsics))
+
+
+@dataclasses.dataclass
+class _Offsets:
+    """What body.forward_kinematics reads of a BodyShape, as traced arrays."""
+
+    offsets_m: object
+    landmark_offsets_m: object
+
+
+_KERNELS: list = []
+
+
+def window_kernel(model, options, setup, settings: Settings, plan: WindowPlan):
+    """(kernel, consts): a compiled WindowKernel that fits this model (made if none does) and the
+    model's and setup's constants for it."""
+    key = (options, settings.weights(), plan.frames, plan.steps_per_frame)
+    for k_key, kernel in _KERNELS:
+        if k_key == key:
+            consts = kernel.model_constants(model, setup)
+            if consts is not None:
+                return kernel, consts
+    kernel = WindowKernel(model, options, settings, plan)
+    while len(_KERNELS) >= 4:
+        _KERNELS.pop(0)
+    _KERNELS.append((key, kernel))
+    return kernel, kernel.model_constants(model, setup)
+
+
+def sim_options(settings: Settings, plan: WindowPlan):
+    """The simulation options of a run: the plan's step and the settings' gains and speed knobs."""
+    from . import sim
+
+    return sim.SimOptions(dt_s=plan.dt_s, kp=settings.kp, kd=settings.kd, solver_iterations=settings.solver_iterations,
+                          contact=settings.contact, dtype=settings.dtype, max_contacts=settings.max_contacts)
+
+
+class WindowObjective:
+    """Loss + gradient of one window of this setup; reused for every window of a clip (same shapes).
+    The compiled code is a shared WindowKernel; options overrides the SimOptions that the settings
+    give (the speed benchmark's knobs)."""
+
+    def __init__(self, setup, settings: Settings, plan: WindowPlan, options=None):
+        from . import sim
+
+        self.setup, self.settings, self.plan = setup, settings, plan
+        self.options = options or sim_options(settings, plan)
+        self.model = sim.build_model(setup.body, setup.scene, self.options)
+        self.kernel, self.consts = window_kernel(self.model, self.options, setup, settings, plan)
+        self.n_knot, self.n_vars = self.kernel.n_knot, self.kernel.n_vars
 
     def value_and_grad_rows(self, X, args):
         """Loss, gradient and per-frame states at M points of one window (vmap, args shared):
@@ -208,13 +281,14 @@ class WindowObjective:
         compiles anew, so callers keep M fixed (basin.batch_rows)."""
         import jax
 
-        if self._rows_vg is None:
+        k = self.kernel
+        if k.rows_vg is None:
             def one(x, *a):
-                (f, aux), g = jax.value_and_grad(self._loss_fn, has_aux=True)(x, *a)
+                (f, aux), g = jax.value_and_grad(k.loss_fn, has_aux=True)(x, *a)
                 return f, g, aux[0]
 
-            self._rows_vg = jax.jit(jax.vmap(one, in_axes=(0,) + (None,) * 8))
-        f, g, qf = self._rows_vg(X, *args)
+            k.rows_vg = jax.jit(jax.vmap(one, in_axes=(0,) + (None,) * 9))
+        f, g, qf = k.rows_vg(X, *args, self.consts)
         return np.asarray(f), np.asarray(g), np.asarray(qf)
 
     def batched_value_and_grad(self, X, batched_args):
@@ -222,16 +296,22 @@ class WindowObjective:
         leading B axis. Returns (f (B,), g (B, n_vars)); the aux rollouts stay on the device."""
         import jax
 
-        if self._batched_vg is None:
-            self._batched_vg = jax.jit(jax.vmap(jax.value_and_grad(lambda *a: self._loss_fn(*a)[0])))
-        return self._batched_vg(X, *batched_args)
+        k = self.kernel
+        if k.batched_vg is None:
+            k.batched_vg = jax.jit(jax.vmap(jax.value_and_grad(lambda *a: k.loss_fn(*a)[0]),
+                                            in_axes=(0,) * 9 + (None,)))
+        return k.batched_vg(X, *batched_args, self.consts)
+
+    def simulate(self, qpos0, qvel0, targets):
+        """This setup's PD rollout (sim.MjxRollout.rollout), jitted: (S, 71), (S, 54) after each step."""
+        return self.kernel.simulate(qpos0, qvel0, targets, self.consts[0])
 
     def value_and_grad(self, x, args):
-        (f, aux), g = self._vg(x, *args)
+        (f, aux), g = self.kernel.vg(x, *args, self.consts)
         return float(f), np.asarray(g), aux
 
     def value(self, x, args):
-        f, aux = self._fwd(x, *args)
+        f, aux = self.kernel.fwd(x, *args, self.consts)
         return float(f), aux
 
 

@@ -30,14 +30,14 @@ class JointObjective:
 
         from . import quat
 
-        self.obj = obj
         W = len(plan.starts)
         self.W = W
         offs = np.array([plan.starts[k + 1] - plan.starts[k] for k in range(W - 1)], int)
-        loss_fn = obj._loss_fn
+        loss_fn = obj.kernel.loss_fn
 
-        def joint(X, base_q0, base_v0, free, kin_q, kp2d, conf, mask, join_weight):
-            f, aux = jax.vmap(loss_fn)(X, base_q0, base_v0, free, kin_q, kp2d, conf, mask, join_weight)
+        def joint(X, base_q0, base_v0, free, kin_q, kp2d, conf, mask, join_weight, consts):
+            f, aux = jax.vmap(loss_fn, in_axes=(0,) * 9 + (None,))(X, base_q0, base_v0, free, kin_q, kp2d, conf,
+                                                                   mask, join_weight, consts)
             qf, vf = aux[0], aux[1]
             total = jnp.sum(f)
             if W > 1:
@@ -56,11 +56,12 @@ class JointObjective:
         self._vg = jax.jit(jax.value_and_grad(joint, has_aux=True))
         self._rows_vg = None
 
-    def __call__(self, X, bargs):
-        (f, aux), g = self._vg(X, *bargs)
+    def __call__(self, X, bargs, consts):
+        """X (W, n), bargs: the windows' stacked arguments, consts: the setup's (WindowObjective)."""
+        (f, aux), g = self._vg(X, *bargs, consts)
         return float(f), np.asarray(g), aux
 
-    def rows(self, X, bargs):
+    def rows(self, X, bargs, consts):
         """M points of the whole clip at once: X (M, W, n) -> (f (M,), g (M, W, n), per-frame qpos
         (M, W, F+1, 71)), numpy. Compiles once per M (basin.batch_rows)."""
         import jax
@@ -70,16 +71,17 @@ class JointObjective:
                 (f, aux), g = jax.value_and_grad(self._joint, has_aux=True)(x, *a)
                 return f, g, aux[1]
 
-            self._rows_vg = jax.jit(jax.vmap(one, in_axes=(0,) + (None,) * 8))
-        f, g, qf = self._rows_vg(X, *bargs)
+            self._rows_vg = jax.jit(jax.vmap(one, in_axes=(0,) + (None,) * 9))
+        f, g, qf = self._rows_vg(X, *bargs, consts)
         return np.asarray(f), np.asarray(g), np.asarray(qf)
 
 
 def joint_objective(obj, plan: WindowPlan) -> JointObjective:
-    """The compiled JointObjective of this window objective and window layout, kept on obj so that
-    a second run of the same clip (the studio's next press) does not compile again."""
+    """The compiled JointObjective of this window objective's kernel and window layout, kept on the
+    kernel so that a second run (the studio's next press, another clip of the same length) does
+    not compile again."""
     key = tuple(plan.starts)
-    cache = obj.__dict__.setdefault("_joint_objectives", {})
+    cache = obj.kernel.joints
     if key not in cache:
         cache[key] = JointObjective(obj, plan)
     return cache[key]
@@ -122,11 +124,11 @@ def optimize_parallel(setup, settings: Settings, progress: Callable[[Progress], 
         return x
 
     def single(x):
-        f, g, aux = joint(x.reshape(W, n), bargs)
+        f, g, aux = joint(x.reshape(W, n), bargs, obj.consts)
         return f, g.reshape(-1), np.asarray(aux[1]), None
 
     def rows(X):
-        f, g, qf = joint.rows(X.reshape(len(X), W, n), bargs)
+        f, g, qf = joint.rows(X.reshape(len(X), W, n), bargs, obj.consts)
         return f, g.reshape(len(X), -1), qf
 
     ev = basin.Evaluator(single, rows, basin.batch_rows(settings), cancel, on_best)

@@ -152,7 +152,9 @@ class MjxRollout:
         self._remat_every = options.remat_every if remat else 0
         self._jax = jax
 
-    def rollout(self, qpos0, qvel0, targets):
+    def rollout(self, qpos0, qvel0, targets, mx=None):
+        """mx: the MJX model to simulate (a traced argument: any model of the same structure as
+        this one's, in the options' dtype); default the model this rollout was built with."""
         import contextlib
 
         import jax
@@ -163,16 +165,17 @@ class MjxRollout:
         # precision too (with x64 on, a third of the step's ops were silently promoted to float64)
         ctx = jax.enable_x64(False) if self._dtype == np.float32 else contextlib.nullcontext()
         with ctx:
-            qp, qv = self._rollout(qpos0.astype(self._dtype), qvel0.astype(self._dtype), targets.astype(self._dtype))
+            qp, qv = self._rollout(qpos0.astype(self._dtype), qvel0.astype(self._dtype), targets.astype(self._dtype),
+                                   self.mx if mx is None else mx)
         return qp.astype(out_dtype), qv.astype(out_dtype)
 
-    def _rollout(self, qpos0, qvel0, targets):
+    def _rollout(self, qpos0, qvel0, targets, mx):
         import jax.numpy as jnp
 
         from . import mjx_solver
 
         mjx_solver.install(self._iterations, self._loop)  # both are read while tracing
-        mx, mjx, kp, dt = self.mx, self._mjx, self.options.kp, self._dtype
+        mjx, kp, dt = self._mjx, self.options.kp, self._dtype
         d0 = mjx.make_data(mx)
         if dt != np.float64:
             d0 = _cast_floats(d0, dt)

@@ -77,4 +77,4 @@ def test_settings_reach_the_simulation_options(demo_setup):
     plan = optimize.plan_windows(demo_setup.n_frames, demo_setup.fps, s)
     obj = optimize.WindowObjective(demo_setup, s, plan)
     assert obj.options.dtype == "float32" and obj.options.max_contacts == 6
-    assert obj.rollout.options.dtype == "float32"
+    assert obj.kernel.rollout.options.dtype == "float32"

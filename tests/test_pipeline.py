@@ -259,3 +259,35 @@ def test_soft_joins_free_later_windows_start_and_stay_near_the_join(demo_estimat
     with pytest.raises(InputError, match="unknown window join"):
         pipeline.reconstruct(est, settings=dataclasses.replace(soft, join="glue"), setup=demo_setup,
                              objective=tiny_objective)
+
+
+def test_a_new_body_reuses_the_compiled_kernel_and_scores_as_if_compiled_for_it(demo_setup, tiny_settings,
+                                                                               tiny_objective):
+    """Body and camera numbers are arguments of the compiled window, not constants: a setup with
+    another body gets the same kernel and the same program text (so the same persistent-cache
+    entry), and its loss and gradient equal those of a kernel built for that body alone."""
+    plan = tiny_objective.plan
+    b = demo_setup.body
+    other = dataclasses.replace(demo_setup, body=dataclasses.replace(
+        b, offsets_m=b.offsets_m * 1.08, landmark_offsets_m=b.landmark_offsets_m * 1.08,
+        capsule_fromto_m=b.capsule_fromto_m * 1.08, capsule_radius_m=b.capsule_radius_m * 0.9,
+        body_mass_kg=b.body_mass_kg * 1.15))
+    shared = optimize.WindowObjective(other, tiny_settings, plan)
+    assert shared.kernel is tiny_objective.kernel
+    args = optimize._window_args(other, plan, 0, other.kin_qpos_frames[0], other.kin_qvel_frames[0], True)
+    x = np.random.default_rng(3).normal(0, 0.02, shared.n_vars)
+    lowered = [shared.kernel.vg.lower(x, *args, o.consts).as_text() for o in (tiny_objective, shared)]
+    assert lowered[0] == lowered[1]
+    f_shared, g_shared, _ = shared.value_and_grad(x, args)
+    f_first, _, _ = tiny_objective.value_and_grad(x, args)
+    kernels = list(optimize._KERNELS)
+    optimize._KERNELS.clear()
+    try:
+        alone = optimize.WindowObjective(other, tiny_settings, plan)
+        assert alone.kernel is not tiny_objective.kernel
+        f_alone, g_alone, _ = alone.value_and_grad(x, args)
+    finally:
+        optimize._KERNELS[:] = kernels
+    assert abs(f_shared - f_first) > 1e-3 * abs(f_first)  # the body does change the loss
+    assert abs(f_shared - f_alone) <= 1e-10 * abs(f_alone)
+    np.testing.assert_allclose(g_shared, g_alone, rtol=1e-8, atol=1e-10 * np.abs(g_alone).max())

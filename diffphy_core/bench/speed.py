@@ -38,18 +38,14 @@ def _peak_rss_mb() -> float:
 
 
 def _with_sim_options(obj, options):
-    """Point a WindowObjective at other simulation options before its first trace.
+    """The WindowObjective of obj's setup, settings and plan under other simulation options.
 
     WindowObjective derives its SimOptions from Settings, which carries only the knobs a user picks
     per run (dtype, max_contacts); the others (remat_every, ls_iterations, solver_loop) are
-    benchmark choices. Its loss reads `obj.rollout` when jit traces it, so swapping model and
-    rollout here is enough."""
-    from .. import sim
+    benchmark choices."""
+    from ..optimize import WindowObjective
 
-    obj.options = options
-    obj.model = sim.build_model(obj.setup.body, obj.setup.scene, options)
-    obj.rollout = sim.MjxRollout(obj.model, options)
-    return obj
+    return WindowObjective(obj.setup, obj.settings, obj.plan, options)
 
 
 def _timed(fn, repeats: int) -> tuple[float, float]:
@@ -134,7 +130,7 @@ def run_speed(window_steps: int = 960, sim_dt_s: float = 0.001, batches=(1, 8, 6
     runs = [("", obj)] + ([("baseline", base)] if base is not None else [])
     rolls, qpos = {}, {}
     for tag, o in runs:
-        rolls[tag] = jax.jit(o.rollout.rollout)
+        rolls[tag] = o.simulate
         t = time.perf_counter()
         qpos[tag] = np.asarray(jax.block_until_ready(rolls[tag](q0, v0, u))[0])
         out["compile_s"]["mjx_forward" + (f"_{tag}" if tag else "")] = time.perf_counter() - t
