@@ -11,10 +11,16 @@ from diffphy_core import optimize
 
 #: advanced settings shown as number fields (name -> (step, min)); defaults come from optimize.Settings
 ADVANCED_FIELDS = {
-    "window_steps": (10, 10), "basin_steps": (1, 1), "basin_candidates": (1, 1),
-    "line_search_trials": (1, 1), "iterations": (1, 1), "sim_dt_s": (0.0005, 0.0005),
+    "window_steps": (10, 10), "basin_steps": (1, 1), "basin_candidates": (1, 0),
+    "line_search_trials": (1, 0), "iterations": (1, 1), "sim_dt_s": (0.0005, 0.0005),
     "kp": (10.0, 0.0), "kd": (0.5, 0.0), "w_root": (0.1, 0.0), "w_joint": (0.01, 0.0),
     "w_image": (0.001, 0.0), "w_limit": (0.001, 0.0), "seed": (1, 0),
+}
+
+#: hover text of the advanced fields that need one
+ADVANCED_HINTS = {
+    "basin_candidates": "local searches batched per round; 0 = auto (all basins at once on a GPU, 1 on a CPU)",
+    "line_search_trials": "step lengths per batched line-search call; 0 = auto (2 on a GPU, 1 on a CPU)",
 }
 
 
@@ -123,7 +129,8 @@ def build(server: viser.ViserServer, n_frames: int, fps: float, image: np.ndarra
         with g.add_folder("Advanced", expand_by_default=False):
             d = optimize.PRESETS[optimize.DEFAULT_PRESET]
             for name, (step, lo) in ADVANCED_FIELDS.items():
-                adv[name] = g.add_number(name, initial_value=getattr(d, name), step=step, min=lo)
+                adv[name] = g.add_number(name, initial_value=getattr(d, name), step=step, min=lo,
+                                         hint=ADVANCED_HINTS.get(name))
     with tabs.add_tab("Results", viser.Icon.CHART_LINE):
         met = g.add_markdown("Run a reconstruction to see metrics.")
         fplot = g.add_uplot(

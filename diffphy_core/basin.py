@@ -1,6 +1,7 @@
 """Basin hopping over BFGS local searches (paper §3.6), one search at a time or several batched.
 
-settings.basin_steps local searches in all. They run in rounds of settings.basin_candidates: the
+settings.basin_steps local searches in all. They run in rounds of settings.basin_candidates (see
+`batching` for 0, auto): the
 first search starts from x0 unperturbed, every other from the current basin perturbed, and a round's
 searches run together (`bfgs.bfgs_batched`, settings.line_search_trials step lengths per call).
 The round's lowest result then meets the Metropolis rule. With one candidate this is classic
@@ -27,9 +28,22 @@ def metropolis_accept(f_new: float, f_cur: float, temperature: float, rng: np.ra
     return bool(rng.random() < math.exp(-(f_new - f_cur) / T_b))
 
 
+def batching(settings) -> tuple[int, int]:
+    """(candidates per round, trial step lengths per call) of these settings, 0 ("auto") decided for
+    the default JAX backend: on a GPU all basins in one round and 2 trials (4 s of Bandai walk on
+    an H100: 56.8 s against 66.1 s one at a time, same accuracy; README, GPU), on a CPU 1 and 1."""
+    import jax
+
+    gpu = jax.default_backend() == "gpu"
+    K = settings.basin_candidates or (max(1, settings.basin_steps) if gpu else 1)
+    L = settings.line_search_trials or (2 if gpu else 1)
+    return max(1, K), max(1, L)
+
+
 def batch_rows(settings) -> int:
     """Rows of the largest call a search of these settings makes: candidates x trial points."""
-    return max(1, settings.basin_candidates) * max(1, settings.line_search_trials)
+    K, L = batching(settings)
+    return K * L
 
 
 def basin_hopping(evaluate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], x0: np.ndarray, settings,
@@ -39,7 +53,7 @@ def basin_hopping(evaluate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]
     perturb(x, rng) -> a new start near x. on_step(first basin of the round, BFGS steps taken in
     the round over all its searches) follows every accepted step. Returns (x, f) of the basin
     accepted last."""
-    K = max(1, settings.basin_candidates)
+    K, L = batching(settings)
     total = max(1, settings.basin_steps)
     x_cur, f_cur = np.array(x0, np.float64), math.inf
     b = 0
@@ -53,7 +67,7 @@ def basin_hopping(evaluate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]
             if on_step is not None:
                 on_step(first, taken[0])
 
-        X, F = bfgs_batched(evaluate, starts, settings.iterations, settings.line_search_trials, step,
+        X, F = bfgs_batched(evaluate, starts, settings.iterations, L, step,
                             max_evals_without_step=settings.max_line_search_evals)
         i = int(np.argmin(F))
         if metropolis_accept(float(F[i]), f_cur, settings.basin_temperature, rng):

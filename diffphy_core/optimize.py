@@ -48,9 +48,11 @@ class Settings:
     basin_stepsize_rad: float = 0.05  # std of the basin-hopping perturbation of the PD targets
     basin_temperature: float = 0.05  # Metropolis temperature, relative to the current loss
     # local searches run together in one batched call per step (basin.basin_hopping): on a GPU K
-    # searches cost about one, so basin_steps = K takes the time of one search
-    basin_candidates: int = 1
-    line_search_trials: int = 1  # step lengths of each line search evaluated per batched call
+    # searches cost about one, so basin_steps = K takes the time of one search. 0 = auto: on a GPU
+    # every basin in one round with 2 trial step lengths per call, on a CPU one at a time (a batch
+    # costs its rows there)
+    basin_candidates: int = 0
+    line_search_trials: int = 0  # step lengths of each line search evaluated per batched call (0 = auto)
     solver_iterations: int = 4
     max_line_search_evals: int = 20  # evaluations without an accepted BFGS step that end a local search
     contact: str = "all"  # capsules that collide with the world: all, lower, feet (body.CONTACT_SETS)

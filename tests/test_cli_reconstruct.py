@@ -63,8 +63,8 @@ def test_settings_flags_default_to_the_default_preset_and_override_fields():
         settings_args.settings_from(p.parse_args(["--sim-dt", "0"]))
     s = settings_args.settings_from(p.parse_args(["--basin-candidates", "4", "--line-search-trials", "3"]))
     assert (s.basin_candidates, s.line_search_trials) == (4, 3)
-    with pytest.raises(InputError, match="--basin-candidates must be positive"):
-        settings_args.settings_from(p.parse_args(["--basin-candidates", "0"]))
+    with pytest.raises(InputError, match="--basin-candidates must be 0"):
+        settings_args.settings_from(p.parse_args(["--basin-candidates", "-1"]))
     with pytest.raises(InputError, match="--max-contacts"):
         settings_args.settings_from(p.parse_args(["--max-contacts", "-1"]))
 

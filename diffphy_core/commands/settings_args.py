@@ -8,8 +8,9 @@ from ..errors import InputError
 
 #: flag -> Settings field, for the numeric overrides that must be positive
 POSITIVE = {"window_steps": "window-steps", "basin_steps": "basin-steps", "iterations": "iterations",
-            "sim_dt_s": "sim-dt", "kp": "kp", "kd": "kd", "basin_candidates": "basin-candidates",
-            "line_search_trials": "line-search-trials"}
+            "sim_dt_s": "sim-dt", "kp": "kp", "kd": "kd"}
+#: the optimiser's batching (>= 0; 0 = auto)
+BATCHING = {"basin_candidates": "basin-candidates", "line_search_trials": "line-search-trials"}
 #: loss weights (>= 0)
 WEIGHTS = {"w_root": "w-root", "w_joint": "w-joint", "w_image": "w-image", "w_limit": "w-limit"}
 
@@ -24,10 +25,11 @@ def add(p) -> None:
     p.add_argument("--window-steps", type=int, help=f"simulation steps per window (paper {paper.window_steps})")
     p.add_argument("--basin-steps", type=int, help=f"local searches per window (paper {paper.basin_steps})")
     p.add_argument("--basin-candidates", type=int,
-                   help="local searches run together in one batched call (default 1; on a GPU K cost about "
-                        "one, so --basin-steps K --basin-candidates K takes the time of one search)")
+                   help="local searches run together in one batched call (default 0, auto: all basins at once on "
+                        "a GPU, where K cost about one; 1 on a CPU)")
     p.add_argument("--line-search-trials", type=int,
-                   help="step lengths of each line search evaluated per batched call (default 1; for a GPU)")
+                   help="step lengths of each line search evaluated per batched call (default 0, auto: 2 on a "
+                        "GPU, 1 on a CPU)")
     p.add_argument("--iterations", type=int, help=f"BFGS iterations per local search (paper {paper.iterations})")
     p.add_argument("--sim-dt", dest="sim_dt_s", type=float, help=f"simulation step, seconds (paper {paper.sim_dt_s})")
     p.add_argument("--kp", type=float, help=f"PD stiffness, N m / rad (paper {paper.kp:g})")
@@ -64,6 +66,13 @@ def settings_from(args):
             raise InputError("<command line>", f"--{WEIGHTS[name]} must be 0 or more, found {v}.",
                              "pass a non-negative weight.", name)
     given.update({k: v for k, v in weights.items() if v is not None})
+    for name, flag in BATCHING.items():
+        v = getattr(args, name, None)
+        if v is not None and v < 0:
+            raise InputError("<command line>", f"--{flag} must be 0 (auto) or more, found {v}.",
+                             "pass 0 for auto or a positive count.", name)
+        if v is not None:
+            given[name] = v
     if (getattr(args, "max_contacts", None) or 0) < 0:
         raise InputError("<command line>", f"--max-contacts must be 0 or more, found {args.max_contacts}.",
                          "pass 0 (keep every contact) or a positive cap.", "max_contacts")
