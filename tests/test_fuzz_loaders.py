@@ -65,7 +65,8 @@ def test_fuzz_estimates_npz(tmp_path, key, cut, muts):
         d = _valid_estimates_dict()
         for m in ms:
             if m != "drop" or key in d:
-                d = _mutate(d, m, key if key in d else "fps")
+                # once the drawn key is dropped, a second mutation hits a field still there
+                d = _mutate(d, m, key if key in d else ("fps" if "fps" in d else sorted(d)[0]))
         p = tmp_path / "est.npz"
         np.savez(p, **d)
         _check_estimates(p)
