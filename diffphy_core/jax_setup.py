@@ -6,6 +6,10 @@ import os
 from pathlib import Path
 
 
+#: False: this process keeps no persistent cache (the test process sets it; tests/conftest.py says why)
+PERSISTENT_CACHE = True
+
+
 def cache_dir() -> Path:
     return Path(os.environ.get("DIFFPHY_JAX_CACHE", str(Path.home() / ".cache" / "diffphy" / "jax")))
 
@@ -14,7 +18,7 @@ def configure() -> None:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    if os.environ.get("DIFFPHY_NO_JAX_CACHE"):
+    if os.environ.get("DIFFPHY_NO_JAX_CACHE") or not PERSISTENT_CACHE:
         return
     d = cache_dir()
     try:

@@ -1,5 +1,11 @@
-"""Shared test setup: float64 JAX, a persistent compilation cache in a temp dir (compiles dominate
-small tests), and session-wide fixtures so each MJX function is compiled once per run."""
+"""Shared test setup: float64 JAX, a persistent compilation cache in a temp dir for the processes the
+tests start (compiles dominate small tests), and session-wide fixtures so each MJX function is
+compiled once per run.
+
+The pytest process itself writes no cache entries: on a cold cache, a whole-suite run (fresh clone,
+2-core CPU) aborted twice inside JAX's cache write (`put_executable_and_time`) at the same test,
+which passed alone and in its own file with a cold cache; within one process the in-memory jit
+caches and the shared window kernels already avoid recompiling."""
 from __future__ import annotations
 
 import os
@@ -13,9 +19,10 @@ os.environ.setdefault("DIFFPHY_JAX_CACHE", str(Path(tempfile.gettempdir()) / "di
 
 import jax  # noqa: E402
 
+from diffphy_core import jax_setup  # noqa: E402
+
+jax_setup.PERSISTENT_CACHE = False  # also when a test calls the CLI in this process
 jax.config.update("jax_enable_x64", True)
-jax.config.update("jax_compilation_cache_dir", os.environ["DIFFPHY_JAX_CACHE"])
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
