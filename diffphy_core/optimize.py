@@ -113,8 +113,8 @@ JOINS = ("continuous", "soft")
 class Progress:
     window: int  # 0-based
     n_windows: int
-    basin: int  # 0-based local search in this window
-    iteration: int  # BFGS iteration within the basin
+    basin: int  # 0-based local search in this window (the first of its round when basins are batched)
+    iteration: int  # BFGS steps taken in this basin round, summed over its batched searches
     evaluations: int  # loss evaluations in this window so far
     loss: float  # loss of the latest evaluation
     best_loss: float  # best loss of this window so far
@@ -493,9 +493,12 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
             cancelled = True
         best = {"f": ev.best_f, "aux": ev.best_aux}
         if best["aux"] is None:
-            # a batched search keeps no rollouts; before the first evaluation (cancelled), the start point
-            f, aux = obj.value(ev.best_x if ev.best_x is not None else np.zeros(obj.n_vars), args)
-            best.update(f=f if ev.best_x is None else ev.best_f, aux=aux)
+            # a batched search keeps no rollouts: simulate its best point (or, cancelled before the
+            # first evaluation, the start point)
+            if ev.best_x is None:
+                best["f"], best["aux"] = obj.value(np.zeros(obj.n_vars), args)
+            else:
+                best["aux"] = obj.value(ev.best_x, args)[1]
         if not np.isfinite(best["f"]):
             # every point of this window simulated to NaN/inf: keep the finished windows (the rest of
             # the clip stays kinematic, as after a cancel) and say so, rather than go on from NaN
