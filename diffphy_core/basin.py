@@ -1,9 +1,9 @@
 """Basin hopping over BFGS local searches (paper §3.6), one search at a time or several batched.
 
-settings.basin_steps local searches in all. They run in rounds of settings.basin_candidates (see
-`batching` for 0, auto): the
-first search starts from x0 unperturbed, every other from the current basin perturbed, and a round's
-searches run together (`bfgs.bfgs_batched`, settings.line_search_trials step lengths per call).
+settings.basin_steps local searches in all. They run in rounds of settings.basin_candidates (0 is
+auto: see `batching`). The first search starts from x0 unperturbed, every other from the current
+basin perturbed, and a round's searches run together (`bfgs.bfgs_batched`, with
+settings.line_search_trials step lengths per call).
 The round's lowest result then meets the Metropolis rule. With one candidate this is classic
 basin hopping, each search starting from the last accepted basin; with K candidates a round
 explores K perturbations of one basin in the time of one search on a GPU (latency-bound), so
