@@ -1,9 +1,29 @@
-"""Process-wide JAX configuration: float64 (gradients feed BFGS) and a persistent compilation
-cache, since compiling a rollout + gradient takes tens of seconds and is identical across runs."""
+"""Process-wide JAX configuration: XLA flags, float64 (gradients feed BFGS) and a persistent
+compilation cache, since compiling a rollout + gradient takes tens of seconds and is identical
+across runs."""
 from __future__ import annotations
 
 import os
 from pathlib import Path
+
+
+#: XLA flags this package sets unless XLA_FLAGS already names them. XLA:CPU's fusion emitters (the
+#: default codegen in jax 0.10) compiled the default window's loss + gradient in 62 s against 40 s
+#: for the legacy emitters and ran it in 0.38 s against 0.33 s, gradients equal to 5e-15 (2-core
+#: CPU, README "Speed"). GPU code is unaffected.
+DEFAULT_XLA_FLAGS = {"--xla_cpu_use_fusion_emitters": "false"}
+
+
+def apply_xla_flags(environ=os.environ) -> str:
+    """Add DEFAULT_XLA_FLAGS to environ["XLA_FLAGS"], keeping any flag the user set; returns it.
+
+    XLA reads the variable when JAX creates its first backend, so this runs when diffphy_core is
+    imported (a process that computed with JAX before that keeps its own flags)."""
+    flags = environ.get("XLA_FLAGS", "").split()
+    named = {f.split("=", 1)[0] for f in flags}
+    flags += [f"{k}={v}" for k, v in DEFAULT_XLA_FLAGS.items() if k not in named]
+    environ["XLA_FLAGS"] = " ".join(flags)
+    return environ["XLA_FLAGS"]
 
 
 #: False: this process keeps no persistent cache (the test process sets it; tests/conftest.py says why)
