@@ -30,9 +30,11 @@ with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx  # noqa: F401
     from mujoco.mjx._src import solver as _solver
 
-_state = {"iterations": 4, "installed": False, "loop": "cond"}
+_state = {"iterations": 4, "installed": False, "loop": "cond", "gradient": "unrolled"}
 _STOCK_SCAN = _solver._while_loop_scan
+_STOCK_SOLVE = _solver.solve
 LOOPS = ("cond", "select")
+GRADIENTS = ("unrolled", "implicit")
 
 
 def _select_while_loop_scan(cond_fun, body_fun, init_val, max_iter):
@@ -58,6 +60,66 @@ def _fixed_trip_while_loop(cond_fun, body_fun, init_val):
     return _loop_scan(cond_fun, body_fun, init_val, _state["iterations"])
 
 
+def _residual(theta, qacc, active):
+    """Optimality condition of the solver's convex problem (pyramidal cone, no friction loss):
+    M qacc - qfrc_smooth + J^T (D active (J qacc - aref)) = 0 at the solution (nv,).
+    M (nv, nv) dense, J (nefc, nv), D, aref, active (nefc,)."""
+    M, qfrc_smooth, J, D, aref = theta
+    return M @ qacc - qfrc_smooth + J.T @ (D * active * (J @ qacc - aref))
+
+
+@jax.custom_vjp
+def _at_solution(theta, qacc, active):
+    return qacc
+
+
+def _at_solution_fwd(theta, qacc, active):
+    return qacc, (theta, qacc, active)
+
+
+def _at_solution_bwd(res, qacc_bar):
+    """Implicit function theorem: with H = dr/dqacc = M + J^T D_active J (symmetric positive
+    definite), the inputs' cotangent is -(dr/dtheta)^T H^-1 qacc_bar. Exact for a converged solve
+    whose active set does not change under the perturbation."""
+    import jax.numpy as jnp
+
+    theta, qacc, active = res
+    M, _, J, D, _ = theta
+    H = M + (J.T * (D * active)) @ J
+    w = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(H), qacc_bar)
+    _, vjp = jax.vjp(lambda th: _residual(th, qacc, active), theta)
+    return vjp(-w)[0], jnp.zeros_like(qacc), jnp.zeros_like(active)
+
+
+_at_solution.defvjp(_at_solution_fwd, _at_solution_bwd)
+
+
+def _implicit_solve(m, d):
+    """MJX's solve with its forward result and an implicit gradient: reverse mode does not trace
+    back through the solver's trips (Newton iterations and line searches) but solves one linear
+    system with the problem's Hessian at the solution. Problems outside the closed form (elliptic
+    cones, friction loss) take the stock solve."""
+    from mujoco.mjx._src import support
+    from mujoco.mjx._src.types import ConeType
+
+    impl, mi = d._impl, m._impl
+    if m.opt.cone != ConeType.PYRAMIDAL or mi.dof_hasfrictionloss.any() or mi.tendon_hasfrictionloss.any():
+        return _STOCK_SOLVE(m, d)
+    sol = _STOCK_SOLVE(jax.lax.stop_gradient(m), jax.lax.stop_gradient(d))
+    qacc = jax.lax.stop_gradient(sol.qacc)
+    J, D, aref = impl.efc_J, impl.efc_D, impl.efc_aref
+    active = (J @ qacc - aref < 0).at[: impl.ne + impl.nf].set(True)
+    active = jax.lax.stop_gradient(active.astype(qacc.dtype))
+    theta = (support.full_m(m, d), d.qfrc_smooth, J, D, aref)
+    qacc = _at_solution(theta, qacc, active)
+    efc_force = -D * active * (J @ qacc - aref)
+    return d.tree_replace({"qacc": qacc, "qfrc_constraint": J.T @ efc_force, "_impl.efc_force": efc_force})
+
+
+def _solve(m, d):
+    return _implicit_solve(m, d) if _state["gradient"] == "implicit" else _STOCK_SOLVE(m, d)
+
+
 class _LaxShim(types.SimpleNamespace):
     def __getattr__(self, name):
         return getattr(jax.lax, name)
@@ -68,7 +130,7 @@ class _JaxShim(types.SimpleNamespace):
         return getattr(jax, name)
 
 
-def install(iterations: int, loop: str = "cond") -> None:
+def install(iterations: int, loop: str = "cond", gradient: str = "unrolled") -> None:
     """Route solve's while_loop through a fixed-trip scan of `iterations` trips, and both that
     scan and the line search's through `loop` ("cond": MJX's own; "select": branch-free).
 
@@ -76,15 +138,20 @@ def install(iterations: int, loop: str = "cond") -> None:
     """
     if loop not in LOOPS:
         raise ValueError(f"solver loop {loop!r} is not one of {LOOPS}")
+    if gradient not in GRADIENTS:
+        raise ValueError(f"solver gradient {gradient!r} is not one of {GRADIENTS}")
     _state["iterations"] = int(iterations)
     _state["loop"] = loop
+    _state["gradient"] = gradient
     if not _state["installed"]:
         _solver.jax = _JaxShim(lax=_LaxShim(while_loop=_fixed_trip_while_loop))
         _solver._while_loop_scan = _loop_scan
+        _solver.solve = _solve
         _state["installed"] = True
 
 
 def uninstall() -> None:
     _solver.jax = jax
     _solver._while_loop_scan = _STOCK_SCAN
+    _solver.solve = _STOCK_SOLVE
     _state["installed"] = False

@@ -53,7 +53,7 @@ class Settings:
     # costs its rows there)
     basin_candidates: int = 0
     line_search_trials: int = 0  # step lengths of each line search evaluated per batched call (0 = auto)
-    solver_iterations: int = 4
+    solver_iterations: int = 10  # Newton iterations of MJX's constraint solver per step, at most (sim.SimOptions)
     max_line_search_evals: int = 20  # evaluations without an accepted BFGS step that end a local search
     contact: str = "all"  # capsules that collide with the world: all, lower, feet (body.CONTACT_SETS)
     dtype: str = "float64"  # precision of the simulated rollout (sim.SimOptions.dtype): float64 or float32

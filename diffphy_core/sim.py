@@ -23,12 +23,14 @@ logging.getLogger("mujoco").setLevel(logging.ERROR)
 @dataclasses.dataclass(frozen=True)
 class SimOptions:
     """Simulation constants. Defaults: the paper's kp/kd and ground friction, MJX Newton solver
-    with 4 fixed-trip iterations (DESIGN.md: 1 iteration chatters)."""
+    with up to 10 iterations (DESIGN.md: 1 iteration chatters; 4 left the demo window's solve
+    unconverged: its loss moved 1.1 % from 4 to 10 iterations and not at all from 10 to 30) and
+    an implicit gradient through it."""
 
     dt_s: float = 0.001
     kp: float = 200.0  # N m / rad
     kd: float = 5.0  # N m s / rad
-    solver_iterations: int = 4
+    solver_iterations: int = 10
     ls_iterations: int = 4
     armature: float = 0.01  # kg m^2, stabilises the light distal links at ms steps
     friction: float = 0.8
@@ -44,6 +46,12 @@ class SimOptions:
     # "select" computes every trip and keeps the converged value (no host sync on a GPU); "auto":
     # "select" on a GPU, "cond" elsewhere
     solver_loop: str = "auto"
+    # how reverse mode goes through the constraint solver (mjx_solver.GRADIENTS): "unrolled" back
+    # through its fixed trips; "implicit" one linear solve with the Hessian at the solution
+    # (implicit function theorem), the forward unchanged. Equal to 1e-14 once the solve has
+    # converged; on one H200 the default window's loss + gradient took 0.256 s against 0.480 s
+    # unrolled (4 iterations, README "Speed")
+    solver_gradient: str = "implicit"
 
 
 def build_spec(body: BodyShape, scene: Scene, options: SimOptions):
@@ -143,7 +151,10 @@ class MjxRollout:
         self.model = model
         self._iterations = options.solver_iterations
         self._loop = resolve_solver_loop(options.solver_loop)
-        mjx_solver.install(options.solver_iterations, self._loop)
+        if options.solver_gradient not in mjx_solver.GRADIENTS:
+            raise ValueError(f"SimOptions.solver_gradient: {options.solver_gradient!r} is not one of "
+                             f"{', '.join(mjx_solver.GRADIENTS)}")
+        mjx_solver.install(options.solver_iterations, self._loop, options.solver_gradient)
         self.mx = mjx.put_model(model)
         self._dtype = np.dtype(options.dtype)
         if self._dtype != np.float64:
@@ -174,7 +185,7 @@ class MjxRollout:
 
         from . import mjx_solver
 
-        mjx_solver.install(self._iterations, self._loop)  # both are read while tracing
+        mjx_solver.install(self._iterations, self._loop, self.options.solver_gradient)  # read while tracing
         mjx, kp, dt = self._mjx, self.options.kp, self._dtype
         d0 = mjx.make_data(mx)
         if dt != np.float64:

@@ -16,6 +16,13 @@ def test_defaults_are_added_and_a_users_flag_is_kept():
     assert jax_setup.apply_xla_flags({}) == "--xla_cpu_use_fusion_emitters=false"
 
 
+def test_another_jaxlib_series_gets_no_flags(monkeypatch):
+    # XLA aborts on a flag it does not know (jaxlib 0.11 aborted on the CPU emitter flag)
+    monkeypatch.setattr(jax_setup, "_jaxlib_version", lambda: "0.11.2")
+    assert jax_setup.apply_xla_flags({"XLA_FLAGS": "--xla_dump_to=/tmp/x"}) == "--xla_dump_to=/tmp/x"
+    assert jax_setup.apply_xla_flags({}) == ""
+
+
 def test_flags_set_on_import_reach_the_backend():
     # a flag XLA only reads at backend creation: set through the same path, it must change the
     # device count JAX sees, which proves the variable is written before the backend exists

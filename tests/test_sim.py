@@ -166,8 +166,9 @@ def _rollout_loss(roll, q0, u):
     return jnp.sum(qp[:, :3] ** 2) + jnp.sum(qp[:, 7:] ** 2) + 1e-3 * jnp.sum(qv ** 2)
 
 
-@pytest.mark.parametrize("speed,rtol", [(dict(remat_every=7), 1e-4), (LEAN, 3e-2), (SELECT, 1e-4)],
-                         ids=["remat_blocks", "lean", "select"])
+@pytest.mark.parametrize("speed,rtol", [(dict(remat_every=7), 1e-4), (LEAN, 3e-2), (SELECT, 1e-4),
+                                        (dict(solver_gradient="unrolled"), 1e-4)],
+                         ids=["remat_blocks", "lean", "select", "unrolled"])
 def test_speed_options_gradient_matches_float64_finite_differences(standing, speed, rtol):
     """Directional derivative of a 40-step rollout loss (feet on the ground) along a PD-target
     direction: autodiff with the speed options vs central differences of the stock float64 rollout.
@@ -200,3 +201,5 @@ def test_bad_speed_options_name_the_field(standing):
         sim.build_model(b, scene, sim.SimOptions(max_contacts=-1))
     with pytest.raises(ValueError, match="SimOptions.solver_loop"):
         sim.MjxRollout(model, sim.SimOptions(solver_loop="while"))
+    with pytest.raises(ValueError, match="SimOptions.solver_gradient"):
+        sim.MjxRollout(model, sim.SimOptions(solver_gradient="adjoint"))

@@ -62,7 +62,7 @@ def _timed(fn, repeats: int) -> tuple[float, float]:
 
 def run_speed(window_steps: int = 960, sim_dt_s: float = 0.001, batches=(1, 8, 64, 256), repeats: int = 3,
               demo_seconds: float = 2.0, max_batch_s: float = 120.0, log=print, contact: str = "all",
-              solver_iterations: int = 4, single: bool = True, sim_overrides: dict | None = None,
+              solver_iterations: int = 10, single: bool = True, sim_overrides: dict | None = None,
               step_accuracy_dts=()) -> dict:
     """single=False skips the C floor, MJX forward and one-window timings (batched throughput only).
 
@@ -254,7 +254,7 @@ def register(bsub) -> None:
     p.add_argument("--batches", default="1,8,64,256", help="comma-separated batch sizes")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--contact", choices=("all", "lower", "feet"), default="all", help="capsules that collide")
-    p.add_argument("--solver-iterations", type=int, default=4)
+    p.add_argument("--solver-iterations", type=int, default=10)
     g = p.add_argument_group("MJX speed options (sim.SimOptions); any of them also times the stock "
                              "options in the same run and prints the before/after ratio")
     g.add_argument("--dtype", choices=("float64", "float32"), help="precision of the rollout")
@@ -263,6 +263,8 @@ def register(bsub) -> None:
     g.add_argument("--ls-iterations", type=int, help="line-search trips per solver iteration")
     g.add_argument("--solver-loop", choices=("auto", "cond", "select"),
                    help="solver loops: cond (branch), select (branch-free; the GPU default), auto")
+    g.add_argument("--solver-gradient", choices=("unrolled", "implicit"),
+                   help="reverse mode through the solver: unrolled trips, or implicit (one solve at the solution)")
     g.add_argument("--lean", action="store_true",
                    help="the recommended CPU set: " + ", ".join(f"{k}={v}" for k, v in LEAN.items()))
     p.add_argument("--step-accuracy", default="", metavar="DTS",
@@ -274,7 +276,7 @@ def register(bsub) -> None:
 def run(args) -> int:
     batches = tuple(int(b) for b in args.batches.split(",") if b)
     over = dict(LEAN) if args.lean else {}
-    for k in ("dtype", "remat_every", "max_contacts", "ls_iterations", "solver_loop"):
+    for k in ("dtype", "remat_every", "max_contacts", "ls_iterations", "solver_loop", "solver_gradient"):
         if getattr(args, k) is not None:
             over[k] = getattr(args, k)
     out = run_speed(args.window_steps, args.sim_dt, batches, args.repeats, log=lambda s: print(s, flush=True),
