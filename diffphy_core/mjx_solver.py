@@ -5,14 +5,22 @@ mujoco-mjx 3.17 (`mujoco/mjx/_src/solver.py::solve`) runs its outer Newton/CG lo
 while_loop. One iteration is differentiable but unstable for a human body (DESIGN.md: chattering
 ankles, exploding gradients). So we give `solve` a `jax` whose `lax.while_loop` is MJX's own
 fixed-trip `_while_loop_scan` (a scan that turns into no-ops once the convergence test passes):
-the forward result is the stock one, and reverse mode works. This touches private MJX code, which
-is why pyproject pins mujoco-mjx.
+the forward result is the stock one. This touches private MJX code, which is why pyproject pins
+mujoco-mjx.
+
+Two ways through it in reverse mode (`install(gradient=...)`):
+- "unrolled": back through every fixed trip (Newton steps and line-search trips).
+- "implicit" (the default in sim.SimOptions): the solve runs without a tangent, and its result is
+  differentiated through the optimality condition of the solver's convex problem (implicit
+  function theorem): one Cholesky solve with the Hessian M + J^T D_active J at the solution. Exact
+  for a converged solve; on one H200 the default window's loss + gradient took 0.256 s against
+  0.480 s unrolled (4 iterations).
 
 `loop="select"` replaces those scans' `lax.cond` (and the line search's, which calls
 `_while_loop_scan` itself) by computing every trip and keeping the old value with `jnp.where` once
 the loop has converged. Same result; no conditional. On a GPU each `lax.cond` waits for its
-predicate on the host, and a step of our body runs 20 of them (4 solver trips, 4 line-search trips
-each). On one H100 "select" made a 203-step window's loss + gradient 1.24x faster (README, Speed);
+predicate on the host, and at 4 solver iterations a step of our body ran 20 of them (4 line-search
+trips each). On one H100 "select" made a 203-step window's loss + gradient 1.24x faster (README, Speed);
 the rest of the per-step time is the step's many small kernels. On the 2-core CPU one run gave
 0.91 s (cond) and 0.80 s (select), within that machine's noise, so MJX's own "cond" stays the CPU
 default until a longer measurement says otherwise.
@@ -131,8 +139,9 @@ class _JaxShim(types.SimpleNamespace):
 
 
 def install(iterations: int, loop: str = "cond", gradient: str = "unrolled") -> None:
-    """Route solve's while_loop through a fixed-trip scan of `iterations` trips, and both that
-    scan and the line search's through `loop` ("cond": MJX's own; "select": branch-free).
+    """Route solve's while_loop through a fixed-trip scan of `iterations` trips, both that scan and
+    the line search's through `loop` ("cond": MJX's own; "select": branch-free), and reverse mode
+    through `gradient` ("unrolled" or "implicit").
 
     Call before tracing a function that steps MJX (both are read at trace time).
     """

@@ -17,10 +17,10 @@ import numpy as np
 
 PAPER_LOSS_GRAD_S = 5.0
 
-#: the CPU options `--lean` applies (sim.SimOptions fields). Measured on the shared 2-core dev CPU
-#: (README, Speed): a cap of 12 contact points, 1.25x on a 40-step rollout at low load but 1.07x and
-#: 0.72x on the 957-step window under load; float32 gave nothing (0.95x) and is left off. Not a
-#: settled win: re-measure on an idle machine before making it a default.
+#: the CPU options `--lean` applies (sim.SimOptions fields): a cap of 12 contact points. On the idle
+#: 2-core dev CPU the 957-step window's loss + gradient took 2.12 s against 3.45 s stock (1.63x, root
+#: within 0.01 mm; README, Speed); under load earlier runs gave 1.07x and 0.72x. Not a default: MuJoCo
+#: C ignores the cap, so the kinetics replay departs from MJX once more than 12 points touch.
 LEAN = {"max_contacts": 12}
 
 
