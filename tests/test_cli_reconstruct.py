@@ -67,6 +67,9 @@ def test_settings_flags_default_to_the_default_preset_and_override_fields():
         settings_args.settings_from(p.parse_args(["--basin-candidates", "-1"]))
     with pytest.raises(InputError, match="--max-contacts"):
         settings_args.settings_from(p.parse_args(["--max-contacts", "-1"]))
+    assert settings_args.settings_from(p.parse_args(["--solver-iterations", "4"])).solver_iterations == 4
+    with pytest.raises(InputError, match="--solver-iterations must be positive"):
+        settings_args.settings_from(p.parse_args(["--solver-iterations", "0"]))
 
 
 def test_settings_reach_the_simulation_options(demo_setup):

@@ -8,7 +8,7 @@ from ..errors import InputError
 
 #: flag -> Settings field, for the numeric overrides that must be positive
 POSITIVE = {"window_steps": "window-steps", "basin_steps": "basin-steps", "iterations": "iterations",
-            "sim_dt_s": "sim-dt", "kp": "kp", "kd": "kd"}
+            "sim_dt_s": "sim-dt", "kp": "kp", "kd": "kd", "solver_iterations": "solver-iterations"}
 #: the optimiser's batching (>= 0; 0 = auto)
 BATCHING = {"basin_candidates": "basin-candidates", "line_search_trials": "line-search-trials"}
 #: loss weights (>= 0)
@@ -32,6 +32,9 @@ def add(p) -> None:
                         "GPU, 1 on a CPU)")
     p.add_argument("--iterations", type=int, help=f"BFGS iterations per local search (paper {paper.iterations})")
     p.add_argument("--sim-dt", dest="sim_dt_s", type=float, help=f"simulation step, seconds (paper {paper.sim_dt_s})")
+    p.add_argument("--solver-iterations", type=int,
+                   help=f"Newton iterations of the contact solver per step, at most (default {paper.solver_iterations}; "
+                        "the gradient through it is exact once it converges)")
     p.add_argument("--kp", type=float, help=f"PD stiffness, N m / rad (paper {paper.kp:g})")
     p.add_argument("--kd", type=float, help=f"PD damping, N m s / rad (paper {paper.kd:g})")
     for field, flag in WEIGHTS.items():
