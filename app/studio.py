@@ -511,8 +511,11 @@ class Studio:
             per_window = max(d.basin_steps * max(d.iterations, 1), 1)
             done = run.window + min((run.basin * d.iterations + run.iteration) / per_window, 1.0)
             p.progress.value = float(np.clip(100.0 * done / run.n_windows, 0, 100)) if run.running else 100.0
-        p.run_info.content = (f"{run.message}  \nloss {run.loss:.4g} · best {run.best_loss:.4g} · "
-                              f"{run.updates} updates")
+        if run.updates or np.isfinite(run.best_loss):
+            p.run_info.content = (f"{run.message}  \nloss {run.loss:.4g} · best {run.best_loss:.4g} · "
+                                  f"{run.updates} updates")
+        else:  # before the first evaluation ("loss nan" told a new user nothing)
+            p.run_info.content = run.message or "No run yet: press Reconstruct."
         if run.loss_history:
             h = np.asarray(run.loss_history, float)
             p.loss_plot.data = (np.arange(len(h), dtype=float), h)
