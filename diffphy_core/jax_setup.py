@@ -11,7 +11,7 @@ from pathlib import Path
 #: default codegen in jax 0.10) compiled the default window's loss + gradient in 62 s against 40 s
 #: for the legacy emitters and ran it in 0.38 s against 0.33 s, gradients equal to 5e-15 (2-core
 #: CPU, README "Speed"). GPU code is unaffected. Set only under the jaxlib series it was measured on:
-#: XLA aborts the process on a flag it does not know (jaxlib 0.11 dropped this one).
+#: XLA aborts the process on a flag it does not know (jaxlib 0.11.2 did on this one).
 DEFAULT_XLA_FLAGS = {"--xla_cpu_use_fusion_emitters": "false"}
 FLAGS_JAXLIB_SERIES = "0.10."
 
