@@ -62,9 +62,10 @@ def _timed(fn, repeats: int) -> tuple[float, float]:
 
 def run_speed(window_steps: int = 960, sim_dt_s: float = 0.001, batches=(1, 8, 64, 256), repeats: int = 3,
               demo_seconds: float = 2.0, max_batch_s: float = 120.0, log=print, contact: str = "all",
-              solver_iterations: int = 10, single: bool = True, sim_overrides: dict | None = None,
+              solver_iterations: int | None = None, single: bool = True, sim_overrides: dict | None = None,
               step_accuracy_dts=()) -> dict:
     """single=False skips the C floor, MJX forward and one-window timings (batched throughput only).
+    solver_iterations None: the Settings default.
 
     sim_overrides: SimOptions fields (dtype, remat_every, max_contacts, ...) for the measured
     objective. When given, the objective with the stock options of the same Settings is timed in
@@ -84,6 +85,8 @@ def run_speed(window_steps: int = 960, sim_dt_s: float = 0.001, batches=(1, 8, 6
     tmp = Path(tempfile.mkdtemp(prefix="diffphy-bench-"))
     synth.make_demo(tmp, seed=0, seconds=demo_seconds)
     est = load(tmp / "estimates.npz")
+    if solver_iterations is None:
+        solver_iterations = Settings.solver_iterations
     settings = Settings(window_steps=window_steps, sim_dt_s=sim_dt_s, contact=contact,
                         solver_iterations=solver_iterations)
     setup = pipeline._settle_initial_height(pipeline.prepare(est))
@@ -254,7 +257,7 @@ def register(bsub) -> None:
     p.add_argument("--batches", default="1,8,64,256", help="comma-separated batch sizes")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--contact", choices=("all", "lower", "feet"), default="all", help="capsules that collide")
-    p.add_argument("--solver-iterations", type=int, default=10)
+    p.add_argument("--solver-iterations", type=int, help="contact solver iterations per step, at most (default: the reconstruction settings' default)")
     g = p.add_argument_group("MJX speed options (sim.SimOptions); any of them also times the stock "
                              "options in the same run and prints the before/after ratio")
     g.add_argument("--dtype", choices=("float64", "float32"), help="precision of the rollout")
