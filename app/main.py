@@ -95,10 +95,10 @@ def start(args, verbose: bool = True):
     """Start the server and the studio; returns (server, studio, url). The caller runs the loop."""
     import viser
 
+    from diffphy_core.jax_setup import configure
+
     from . import auth, core
     from .studio import Studio
-
-    from diffphy_core.jax_setup import configure
 
     configure()  # float64 and the on-disk compile cache: the second start skips most compiling
     session = open_session(args)

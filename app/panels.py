@@ -43,6 +43,16 @@ ADVANCED_FIELDS = {
                 "weight of L_s: feet touching the floor (within 5 mm) that move between frames (m²); 0 = off"),
     "w_smooth": ("Smoothness w_a (1/rad²)", 0.01, 0.0,
                  "weight of L_a: second differences (rad²) of the PD targets over frames; 0 = off"),
+    "w_jerk": ("Jerk weight w_v (1/m²)", 1.0, 0.0,
+               "weight of L_v: third differences (m²) of the simulated landmarks over frames; 0 = off"),
+    "w_root_vel": ("Root-velocity weight w_rv (s²/m²)", 1.0, 0.0,
+                   "weight of L_rv: squared difference ((m/s)²) of the simulated to the kinematic root velocity; 0 = off"),
+    "w_landmark": ("Landmark weight w_p (1/m²)", 1.0, 0.0,
+                   "weight of L_p: mean squared world distance (m²) of the simulated to the kinematic landmarks; 0 = off"),
+    "guard_root_m": ("Fall guard distance (m)", 0.01, 0.0,
+                     "a window whose simulated root leaves the kinematic root by more than this is searched again; 0 = off"),
+    "guard_rounds": ("Fall guard rounds", 1, 0,
+                     "at most this many more basin-hopping rounds for a window the fall guard catches; 0 = off"),
     "seed": ("Random seed", 1, 0, "seed of the basin-hopping perturbations (same seed, same result)"),
 }
 

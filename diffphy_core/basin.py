@@ -62,7 +62,7 @@ def basin_hopping(evaluate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]
         starts = np.stack([x_cur.copy() if b + c == 0 else perturb(x_cur, rng) for c in range(k)])
         taken = [0]
 
-        def step(*_, first=b):
+        def step(*_, first=b, taken=taken):
             taken[0] += 1
             if on_step is not None:
                 on_step(first, taken[0])

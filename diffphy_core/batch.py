@@ -119,7 +119,7 @@ def find_clips(source, out_dir=None) -> list[Clip]:
         except (UnicodeDecodeError, OSError) as e:
             raise InputError(src, f"is neither a folder, an .npz nor a readable list file ({e}).",
                              "pass a folder, an estimates .npz, or a text file with one path per line.") from None
-        for n, line in enumerate(lines, 1):
+        for _n, line in enumerate(lines, 1):
             line = line.strip()
             if not line or line.startswith("#"):
                 continue
@@ -650,7 +650,7 @@ def run_batch(source, out_dir, settings, workers: int | None = None, address: st
                 last_summary = time.time()
     except KeyboardInterrupt:
         backend.cancel(pending)
-        for c, fp, base in list(pending.values()) + queue:
+        for c, _fp, base in list(pending.values()) + queue:
             rows[c.name] = dict(base, status="interrupted")
             counts["interrupted"] += 1
         bar(counts, 0, final=True)

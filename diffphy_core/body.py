@@ -11,7 +11,7 @@ import json
 import numpy as np
 
 from . import quat, skeleton
-from .skeleton import BODIES, DEFAULT_OFFSETS_M, JOINTS
+from .skeleton import BODIES, DEFAULT_OFFSETS_M
 
 #: de Leva (1996) segment mass fractions (male adults), assigned to our bodies; they sum to 1.
 DE_LEVA_MASS_FRACTION: dict[str, float] = {

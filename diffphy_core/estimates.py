@@ -5,7 +5,6 @@ Every importer produces this; everything downstream consumes it. See README "For
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import warnings
 from pathlib import Path

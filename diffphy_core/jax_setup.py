@@ -6,7 +6,6 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-
 #: XLA flags this package sets unless XLA_FLAGS already names them. XLA:CPU's fusion emitters (the
 #: default codegen in jax 0.10) compiled the default window's loss + gradient in 62 s against 40 s
 #: for the legacy emitters and ran it in 0.38 s against 0.33 s, gradients equal to 5e-15 (2-core

@@ -2,8 +2,8 @@
 
 L = w_r L_r + w_j L_j + w_i L_i + w_l L_l (paper weights 10, 0.1, 0.01, 0.01), plus two terms of
 ours that are off at weight 0 (docs/method.md): w_s L_s (foot slide on the ground), w_a L_a
-(smoothness of the PD targets), w_v L_v (jerk of the simulated landmarks) and w_rv L_rv (root
-velocity).
+(smoothness of the PD targets), w_v L_v (jerk of the simulated landmarks), w_rv L_rv (root
+velocity) and w_p L_p (world landmark positions).
 """
 from __future__ import annotations
 
@@ -25,6 +25,7 @@ class LossWeights:
     smooth: float = 0.0  # L_a, second differences of the PD-target offsets over frames (ours; 0 = off)
     jerk: float = 0.0  # L_v, third differences of the simulated landmarks over frames (ours; 0 = off)
     root_vel: float = 0.0  # L_rv, root velocity against the kinematic root's (ours; 0 = off)
+    landmark: float = 0.0  # L_p, world positions of the landmarks against the kinematic ones (ours; 0 = off)
 
 
 def root_loss(root_sim_m, root_kin_m):
@@ -114,6 +115,16 @@ def root_velocity_loss(root_vel_sim, root_vel_kin):
     return jnp.mean(jnp.sum((root_vel_sim - root_vel_kin) ** 2, -1))
 
 
+def landmark_loss(landmarks_sim_m, landmarks_kin_m, frame_mask):
+    """L_p: mean over good frames and landmarks of the squared world distance (m^2) of the simulated
+    landmarks (F, L, 3) to the kinematic ones (F, L, 3); frame_mask (F,) 1 = use the frame. L_r
+    and L_j hold the pelvis and the joint rotations, but a rotation error near the root swings every
+    landmark below it: this holds the pose where MPJPE-G measures it, in world coordinates."""
+    d2 = jnp.sum((landmarks_sim_m - landmarks_kin_m) ** 2, -1)
+    w = frame_mask[:, None] * jnp.ones_like(d2)
+    return jnp.sum(d2 * w) / jnp.maximum(jnp.sum(w), 1.0)
+
+
 def jerk_loss(landmarks_m):
     """L_v: mean over frames of sum_k |a_{t+1} - a_t|^2 (m^2), a the second difference per frame of
     the landmarks (F, L, 3): the squared counterpart of the TV metric, so a window can trade a
@@ -133,4 +144,6 @@ def total_loss(terms: dict, w: LossWeights):
         total = total + w.jerk * terms["jerk"]
     if w.root_vel:
         total = total + w.root_vel * terms["root_vel"]
+    if w.landmark:
+        total = total + w.landmark * terms["landmark"]
     return total

@@ -48,6 +48,7 @@ class Settings:
     w_smooth: float = 0.0  # smoothness of the PD-target offsets over frames (losses.smooth_loss; ours)
     w_jerk: float = 0.0  # jerk of the simulated landmarks (losses.jerk_loss; ours)
     w_root_vel: float = 0.0  # root velocity against the kinematic root's (losses.root_velocity_loss; ours)
+    w_landmark: float = 0.0  # world landmark positions against the kinematic ones (losses.landmark_loss; ours)
     seed: int = 0
     basin_stepsize_rad: float = 0.05  # std of the basin-hopping perturbation of the PD targets
     basin_temperature: float = 0.05  # Metropolis temperature, relative to the current loss
@@ -80,10 +81,15 @@ class Settings:
     # start each window's PD targets, on the frames it shares with the previous window, from that
     # window's solution (receding horizon) instead of the first guess
     warm_start: bool = True
+    # fall guard: a window whose simulated root leaves the kinematic root by more than guard_root_m
+    # (m, at any of its frames) is searched again, up to guard_rounds more basin-hopping rounds of
+    # basin_steps searches each, before the run moves on (0 = off, the paper)
+    guard_root_m: float = 0.0
+    guard_rounds: int = 0
 
     def weights(self) -> LossWeights:
         return LossWeights(self.w_root, self.w_joint, self.w_image, self.w_limit, self.w_slide, self.w_smooth, self.w_jerk,
-                           self.w_root_vel)
+                           self.w_root_vel, self.w_landmark)
 
 
 #: named settings. "paper": the paper's constants (1 ms steps, 960-step windows, 5 basins x 50
@@ -269,6 +275,10 @@ class WindowKernel:
                 terms["smooth"] = losses.smooth_loss(xk)
             if w.jerk:
                 terms["jerk"] = losses.jerk_loss(lm)
+            if w.landmark:
+                lm_kin = body_mod.forward_kinematics(shape, kin_q[:, :3], kin_q[:, 3:7],
+                                                     kin_q[:, 7:].reshape(F + 1, 16, 4))[2]
+                terms["landmark"] = losses.landmark_loss(lm, lm_kin, mask)
             if w.root_vel:
                 v_kin = losses.kinematic_root_velocity(kin_q[:, :3], n * plan.dt_s)
                 terms["root_vel"] = losses.root_velocity_loss(vf[:, :3], v_kin)
@@ -413,7 +423,7 @@ def cached_objective(setup, settings: Settings, plan: WindowPlan) -> WindowObjec
     process (the studio's second run, the next clip of a batch with the same body); the persistent
     JAX cache serves repeats across processes."""
     compile_fields = (settings.kp, settings.kd, settings.w_root, settings.w_joint, settings.w_image,
-                      settings.w_limit, settings.w_slide, settings.w_smooth, settings.w_jerk, settings.w_root_vel,
+                      settings.w_limit, settings.w_slide, settings.w_smooth, settings.w_jerk, settings.w_root_vel, settings.w_landmark,
                       settings.solver_iterations, settings.contact, settings.dtype,
                       settings.max_contacts)
     key = (setup.body.to_json(), setup.scene.to_json(), tuple(np.asarray(setup.intrinsics).tolist()),
@@ -533,6 +543,7 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
     step_q, step_v, step_u = [], [], []
     history: list[float] = []
     jumps: list[float] = []  # root distance (m) of each window's start from its predecessor's state there
+    guarded: set[int] = set()  # windows the fall guard searched again
     cancelled = nonfinite = False
     base_q0, base_v0 = setup.kin_qpos_frames[0], setup.kin_qvel_frames[0]
     first = 0
@@ -586,8 +597,17 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
         ev = basin.Evaluator(lambda x: _single(obj, x, args), lambda X: obj.value_and_grad_rows(X, args),
                              basin.batch_rows(settings), cancel, on_best, mask)
         x0 = window_start_point(obj.n_vars, plan, start, guess, prev if settings.warm_start else None)
+        kin_root = args[3][:, :3]
         try:
             basin.basin_hopping(ev, x0, settings, rng, perturb, on_step)
+            for extra in range(settings.guard_rounds if settings.guard_root_m > 0 else 0):
+                if ev.best_frames is None or window_root_error_m(ev.best_frames, kin_root) <= settings.guard_root_m:
+                    break
+                guarded.add(wi)
+                # a fresh start from the best point (new curvature pairs, new perturbations): the
+                # window's search had stalled on a contact kink or in a basin that drifts
+                basin.basin_hopping(ev, ev.best_x, settings, np.random.default_rng([settings.seed, wi, extra + 1]),
+                                    perturb, on_step)
         except Cancelled:
             cancelled = True
         best = {"f": ev.best_f, "aux": ev.best_aux}
@@ -637,5 +657,12 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
         "loss_history": np.asarray(history), "cancelled": cancelled, "nonfinite": nonfinite,
         "join_jumps_m": np.asarray(jumps),
         "frames_done": stop + 1 if step_q else 0,
+        "guarded_windows": sorted(guarded),
     }
+
+
+def window_root_error_m(qpos_frames: np.ndarray, kin_root_m: np.ndarray) -> float:
+    """Largest distance (m) of a window's simulated root, qpos_frames (F+1, 71), from the kinematic
+    root (F+1, 3) over its frames: what the fall guard compares with Settings.guard_root_m."""
+    return float(np.max(np.linalg.norm(np.asarray(qpos_frames)[:, :3] - kin_root_m, axis=-1)))
 

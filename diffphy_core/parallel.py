@@ -19,8 +19,16 @@ import numpy as np
 
 from . import basin
 from .errors import Cancelled
-from .optimize import (JOIN_POSE_WEIGHT, JOIN_VEL_WEIGHT, Progress, Settings, WindowPlan, _window_args,
-                       cached_objective, plan_windows)
+from .optimize import (
+    JOIN_POSE_WEIGHT,
+    JOIN_VEL_WEIGHT,
+    Progress,
+    Settings,
+    WindowPlan,
+    _window_args,
+    cached_objective,
+    plan_windows,
+)
 
 
 class JointObjective:

@@ -211,11 +211,12 @@ def continuity_warning(result) -> str:
 
 
 def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_mod.BodyShape | None = None,
-                settings: Settings = Settings(), progress: Callable[[Progress], None] | None = None,
+                settings: Settings | None = None, progress: Callable[[Progress], None] | None = None,
                 cancel: Callable[[], bool] | None = None, setup: Setup | None = None,
                 bad_frames: np.ndarray | None = None, objective=None, checkpoint_path=None,
                 resume: bool | str = False) -> ReconstructionResult:
-    """Physics-based reconstruction of a clip. Cancel keeps the best motion so far.
+    """Physics-based reconstruction of a clip (settings: the default preset unless given). Cancel
+    keeps the best motion so far.
 
     `objective` (optimize.WindowObjective) reuses a compiled loss for the same body, scene and
     settings; by default one is taken from the process-wide cache. checkpoint_path: after each
@@ -226,6 +227,10 @@ def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_
 
     from . import sim
 
+    if settings is None:
+        from .optimize import settings_with
+
+        settings = settings_with()  # the default preset, as the CLI and the studio use
     setup = setup or prepare(est, scene, body, bad_frames)
     run_setup = _settle_initial_height(setup)
     # "auto" is sequential on every backend: only the sequential windows make one continuous

@@ -372,7 +372,7 @@ def solve_ik(shape: body.BodyShape, landmarks, weights, init_qpos=None, iteratio
         out_p, out_q, out_c = [], [], []
         for c in range(0, T, CHUNK):
             sl = slice(c, c + CHUNK)
-            cut = (lambda n: None if n is None else tuple(a[sl] for a in n))  # noqa: E731
+            cut = (lambda n, sl=sl: None if n is None else tuple(a[sl] for a in n))
             nbs = [] if nb_prev is None else [cut(nb_prev), cut(nb_next)]
             problem = _Problem(shape, lm[sl], sqrt_w[sl], nbs, reg_w, limits, weights_cfg.limit_weight, smooth_w)
             p, q, cost = _levenberg_marquardt(problem, pos[sl], quats[sl], n_iter)

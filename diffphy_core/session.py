@@ -22,12 +22,11 @@ import os
 import re
 import shutil
 from pathlib import Path
-
-from .atomic import write_atomic as _write_atomic
 from typing import Callable
 
 import numpy as np
 
+from .atomic import write_atomic as _write_atomic
 from .errors import InputError
 from .scene import Box, Scene
 

@@ -139,9 +139,9 @@ class MjxRollout:
 
     def __init__(self, model, options: SimOptions, remat: bool = True):
         import jax
+        from mujoco import mjx
 
         from . import mjx_solver
-        from mujoco import mjx
 
         if options.dtype not in DTYPES:
             raise ValueError(f"SimOptions.dtype: {options.dtype!r} is not one of {DTYPES}")

@@ -126,7 +126,7 @@ def load_motion(path=None) -> MotionSpec:
             raise InputError(path, f"no track for foot '{f}'.", f"add feet.{f} with t, x, y, lift, yaw.", f"feet.{f}")
         feet[f] = _track(raw["feet"][f], ("x", "y", "lift", "yaw"), path, f"feet.{f}")
         if np.any(feet[f]["lift"].values < 0):
-            raise InputError(path, f"foot lift must be >= 0 (the sole may not go below the ground).",
+            raise InputError(path, "foot lift must be >= 0 (the sole may not go below the ground).",
                              "use 0 for a planted foot.", f"feet.{f}.lift")
     joints = {}
     for j, tr in raw["joints"].items():

@@ -12,7 +12,6 @@ import os
 import tempfile
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 os.environ.setdefault("DIFFPHY_JAX_CACHE", str(Path(tempfile.gettempdir()) / "diffphy-test-jax-cache"))

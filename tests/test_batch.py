@@ -9,11 +9,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import TINY  # pytest puts tests/ on sys.path
 
 from diffphy_core import batch, cli
 from diffphy_core.optimize import Settings
-
-from conftest import TINY  # pytest puts tests/ on sys.path
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_FLAGS = ["--preset", "fast", "--window-steps", str(TINY["window_steps"]),

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
+from test_export_synth import make_result
 
 from diffphy_core import body as body_mod
 from diffphy_core import skeleton
 from diffphy_core.errors import InputError
 from diffphy_core.export import EXPORTERS, export_bvh
-from test_export_synth import make_result
 
 bvhio = pytest.importorskip("bvhio")
 

@@ -5,9 +5,9 @@ import mujoco
 import numpy as np
 import pygltflib as gl
 import pytest
+from test_export_synth import make_result
 
 from diffphy_core import cli
-from test_export_synth import make_result
 
 
 @pytest.fixture(scope="module")

@@ -7,11 +7,11 @@ import pygltflib as gl
 import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
+from test_export_synth import make_result
 
 from diffphy_core import body as body_mod
 from diffphy_core import skeleton
 from diffphy_core.export import EXPORTERS, export_glb
-from test_export_synth import make_result
 
 _DTYPE = {gl.FLOAT: np.float32, gl.UNSIGNED_INT: np.uint32, gl.UNSIGNED_SHORT: np.uint16}
 _WIDTH = {"SCALAR": 1, "VEC3": 3, "VEC4": 4}
@@ -76,7 +76,7 @@ def test_glb_structure_and_animation_keys(exported):
     assert g.asset.version == "2.0"
     assert len(g.nodes) == 17 + 1 + len(r.scene.boxes)
     assert [n.name for n in g.nodes[:17]] == list(skeleton.BODIES)
-    for i, b in enumerate(skeleton.BODIES[1:], start=1):
+    for i in range(1, len(skeleton.BODIES)):
         assert i in g.nodes[skeleton.PARENT_INDEX[i]].children
     assert len(g.animations) == 1
     anim = g.animations[0]

@@ -5,11 +5,11 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import pytest
+from test_export_synth import make_result
 
 from diffphy_core import body as body_mod
 from diffphy_core import skeleton
 from diffphy_core.export import EXPORTERS, export_mjcf
-from test_export_synth import make_result
 
 
 @pytest.fixture(scope="module")

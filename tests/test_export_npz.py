@@ -7,10 +7,10 @@ import json
 
 import numpy as np
 import pytest
+from test_export_synth import GROUPS, make_result
 
 from diffphy_core import skeleton
 from diffphy_core.export import EXPORTERS, export_npz
-from test_export_synth import GROUPS, make_result
 
 K = 10  # simulation steps per video frame in the synthetic result
 

@@ -1,12 +1,11 @@
 """Fuzz the loaders: mutated estimates .npz, JSON, BVH, array files and videos must either load as
 valid data or raise InputError, never another exception."""
-import io
 import json
-import zipfile
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from diffphy_core import estimates, video
 from diffphy_core.errors import InputError

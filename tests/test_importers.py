@@ -98,7 +98,7 @@ def _rest_front_view(names_map, depth):
     """Our default rest body seen from the front at `depth` m: camera-frame points per landmark."""
     lm = skeleton.rest_landmarks_default()  # world: x fwd, y left, z up; camera looks along -x
     cam = np.stack([-lm[:, 1], -(lm[:, 2] - 0.925), depth + 0 * lm[:, 0]], -1)
-    return {n: cam[skeleton.LANDMARKS.index(l)] for n, l in names_map.items()}
+    return {n: cam[skeleton.LANDMARKS.index(lmk)] for n, lmk in names_map.items()}
 
 
 def test_openpose_folder_lifts_depth_from_torso(tmp_path):

@@ -16,12 +16,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import shared_data_or_skip
 
 from diffphy_core import cli, estimates, video
 from diffphy_core.errors import InputError
 from diffphy_core.importers import mediapipe_env, mediapipe_video
-
-from conftest import shared_data_or_skip
 
 W, H = 64, 48
 

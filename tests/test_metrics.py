@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from diffphy_core import metrics, skeleton
+from diffphy_core import metrics
 from diffphy_core.body import body_spec, make_body
 from diffphy_core.estimates import KinematicEstimates
 from diffphy_core.quat import exp, identity

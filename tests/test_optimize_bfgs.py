@@ -110,7 +110,7 @@ def test_batched_searches_follow_each_search_alone_in_fewer_calls(trials):
     plain_evals = []
     for s in starts:
         seen = []
-        _plain_search(lambda x: (seen.append(1), _rosenbrock(x))[1], s.copy(), 40)
+        _plain_search(lambda x, seen=seen: (seen.append(1), _rosenbrock(x))[1], s.copy(), 40)
         plain_evals.append(len(seen))
     def counting(limit):
         calls = [0]

@@ -13,11 +13,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from test_importers_bvh import TINY as TINY_BVH  # pytest puts tests/ on sys.path
 from test_studio_app import make_clip
 
-from diffphy_core import cli, estimates
+from diffphy_core import cli
 from diffphy_core.errors import InputError
 
 N_FRAMES = 12

@@ -555,7 +555,7 @@ def test_timeline_follows_the_optimised_window_until_the_user_moves_it(studio_no
     assert starts == plan.starts == [0, 2, 4, 6, 7] and F == plan.frames == 4
     for k in range(3):
         run.next_window.release()
-        _tick_until(st, lambda: st.ui.run.window == k and st.ui.frame == starts[k] + F // 2, what=f"window {k}")
+        _tick_until(st, lambda k=k: st.ui.run.window == k and st.ui.frame == starts[k] + F // 2, what=f"window {k}")
         assert st.panels.frame.value == starts[k] + F // 2  # the slider the browsers show moved too
         assert starts[k] <= st.ui.frame <= starts[k] + F
     # the user moves the slider during the run: from then on the timeline is theirs
@@ -571,10 +571,10 @@ def test_timeline_follows_the_optimised_window_until_the_user_moves_it(studio_no
 
 
 def test_time_range_reconstructs_only_its_frames(studio_no_browser):
-    from diffphy_core.session import Session
     from test_export_synth import make_result
 
     from app import core
+    from diffphy_core.session import Session
 
     st, _ = studio_no_browser
     p = st.panels
@@ -624,8 +624,9 @@ def _partial(seed: int = 1, n_frames: int = N_FRAMES):
 
 
 def test_a_cancelled_rerun_keeps_the_complete_result(studio_no_browser, monkeypatch):
-    from diffphy_core.result import ReconstructionResult
     from test_export_synth import make_result
+
+    from diffphy_core.result import ReconstructionResult
 
     st, _ = studio_no_browser
     folder = st.session.folder
@@ -753,7 +754,7 @@ def test_advanced_fields_have_labels_units_and_hints():
 
     defaults = optimize.PRESETS[optimize.DEFAULT_PRESET]
     names = {f.name for f in dataclasses.fields(optimize.Settings)}
-    for name, (label, step, lo, hint) in panels.ADVANCED_FIELDS.items():
+    for name, (label, _step, _lo, hint) in panels.ADVANCED_FIELDS.items():
         assert name in names and not label.startswith(name) and label[0].isupper() and len(hint) > 20, name
         assert isinstance(getattr(defaults, name), (int, float))
     for name in ("w_root", "w_joint", "w_image", "w_limit", "w_slide", "w_smooth", "kp", "kd", "sim_dt_s"):

@@ -318,7 +318,7 @@ def test_timeline_follows_the_run_until_the_user_moves_it(studio, page, monkeypa
     for k in range(2):
         run.next_window.release()
         want = starts[k] + F // 2
-        _wait(lambda: _slider_value(page) == want, 10, f"the page's timeline to reach window {k} (frame {want})")
+        _wait(lambda want=want: _slider_value(page) == want, 10, f"the page's timeline to reach window {k} (frame {want})")
         assert st.ui.frame == want
     slider = page.get_by_role("slider").first
     slider.focus()
@@ -342,7 +342,7 @@ def test_advanced_fields_are_labelled_and_choices_are_dropdowns(studio, page):
     time.sleep(0.5)
     from app import panels
 
-    for name, (label, *_rest) in panels.ADVANCED_FIELDS.items():
+    for label, *_rest in panels.ADVANCED_FIELDS.values():
         assert page.get_by_label(label, exact=True).first.is_visible(), label
     assert not page.get_by_text("w_root", exact=True).first.is_visible()
     n_undo = len(st.session._undo)
@@ -644,9 +644,10 @@ def test_estimate_from_a_video_uploaded_alone(studio, page, tmp_path, monkeypatc
     import stat
     import sys
 
+    from test_studio_app import FAKE_MEDIAPIPE, _mediapipe_arrays
+
     from diffphy_core import estimates
     from diffphy_core.importers import mediapipe_env
-    from test_studio_app import FAKE_MEDIAPIPE, _mediapipe_arrays
 
     st, _ = studio
     new = make_clip(tmp_path / "new", T=20)

@@ -5,10 +5,10 @@ import dataclasses
 import threading
 
 import numpy as np
+from conftest import TINY
 
 from app.state import RunStatus
 from app.worker import ReconstructWorker, RunRequest
-from conftest import TINY
 
 
 def _run(req, stop_in_window=None):

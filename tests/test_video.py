@@ -16,7 +16,7 @@ def clip(tmp_path_factory):
     """8 frames of 64x48, each a solid colour with a white square at a frame-dependent x."""
     p = tmp_path_factory.mktemp("v") / "clip.mp4"
     frames = []
-    for i, c in enumerate(COLOURS):
+    for c in COLOURS:
         f = np.zeros((48, 64, 3), np.uint8)
         f[:] = c
         frames.append(f)

@@ -9,6 +9,9 @@ spec=$1; limit=$2
 python3 -m pip install -q --no-deps --no-index --upgrade --target "$PWD/.pylib" .wheels/*.whl 2>&1 | grep -v -i warning | tail -3
 export PYTHONPATH=$PWD:$PWD/.pylib PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 res=/tmp/res; mkdir -p "$res"
+# pack what has finished every 20 s: a call cut off at its limit still returns the finished jobs
+( while sleep 20; do tar czf "$OUT/partial.tar.gz" -C "$res" . 2>/dev/null; done ) &
+packer=$!
 nproc; nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 core=0
 while IFS='|' read -r name where args; do
@@ -28,6 +31,7 @@ while IFS='|' read -r name where args; do
   fi
   core=$((core + 2))
 done < "$spec"
-wait
+wait $(jobs -p | grep -v "^$packer$")
+kill $packer 2>/dev/null
 for f in "$res"/*.log; do echo "#### $f"; grep -E "^(accuracy|pose2sim|input|kinematics|physics|==)" "$f"; done
 tar czf "$OUT/results.tar.gz" -C "$res" .

@@ -26,8 +26,14 @@ import numpy as np
 from .. import metrics, skeleton, triangulate
 from ..errors import InputError
 from ..estimates import KinematicEstimates
-from .accuracy import (add_settings_args, machine_string, make_settings, reconstruct_and_score, up_angle_deg,
-                       write_and_print)
+from .accuracy import (
+    add_settings_args,
+    machine_string,
+    make_settings,
+    reconstruct_and_score,
+    up_angle_deg,
+    write_and_print,
+)
 
 CALIB = "video/pose2sim_singleperson_Calib.qca.txt"
 KEYPOINTS = "keypoints/pose2sim_singleperson_{cam}_mediapipe_pose.npz"

@@ -144,8 +144,8 @@ def run_speed(window_steps: int = 960, sim_dt_s: float = 0.001, batches=(1, 8, 6
     rec = {tag: {"fwd": [], "lg": []} for tag, _ in runs}
     for _ in range(repeats):
         for tag, o in runs:
-            rec[tag]["fwd"].append(_timed(lambda: jax.block_until_ready(rolls[tag](q0, v0, u)), 1))
-            rec[tag]["lg"].append(_timed(lambda: o.value_and_grad(x, args), 1))
+            rec[tag]["fwd"].append(_timed(lambda tag=tag: jax.block_until_ready(rolls[tag](q0, v0, u)), 1))
+            rec[tag]["lg"].append(_timed(lambda o=o: o.value_and_grad(x, args), 1))
     for tag, _ in runs:
         fw = np.median(np.array(rec[tag]["fwd"]), 0)
         lg = np.median(np.array(rec[tag]["lg"]), 0)
@@ -194,7 +194,8 @@ def _batched(obj, args, out, batches, repeats, max_batch_s, log) -> dict:
             t = time.perf_counter()
             jax.block_until_ready(obj.batched_value_and_grad(X, bargs))
             c = time.perf_counter() - t
-            dt = _median_time(lambda: jax.block_until_ready(obj.batched_value_and_grad(X, bargs)), max(1, repeats - 1))
+            dt = _median_time(lambda X=X, bargs=bargs: jax.block_until_ready(obj.batched_value_and_grad(X, bargs)),
+                              max(1, repeats - 1))
         except Exception as e:  # out of memory at large batches: record and stop growing
             log(f"batch {B}: failed ({type(e).__name__}: {str(e)[:120]})")
             out["throughput"][str(B)] = None

@@ -12,6 +12,7 @@ from ..export import EXPORTERS, SUFFIX
 from ..export.frames import check_fps, output_times
 from ..result import ReconstructionResult
 
+
 def register(sub) -> None:
     p = sub.add_parser("export", help="write a result as BVH, GLB (glTF), MJCF + qpos, or npz + CSV")
     p.add_argument("result", type=Path, help="result.npz written by `diffphy reconstruct`")

@@ -14,7 +14,7 @@ BATCHING = {"basin_candidates": "basin-candidates", "line_search_trials": "line-
 #: loss weights (>= 0)
 WEIGHTS = {"w_root": "w-root", "w_joint": "w-joint", "w_image": "w-image", "w_limit": "w-limit",
            "w_slide": "w-slide", "w_smooth": "w-smooth", "w_jerk": "w-jerk",
-           "w_root_vel": "w-root-vel"}
+           "w_root_vel": "w-root-vel", "w_landmark": "w-landmark"}
 
 
 def add(p) -> None:
@@ -58,6 +58,11 @@ def add(p) -> None:
                         "window's solution (default on)")
     p.add_argument("--overlap-frames", type=int,
                    help="frames each window looks ahead past the next window's start (sequential; default 4)")
+    p.add_argument("--guard-root-m", type=float,
+                   help="fall guard: search a window again when its simulated root leaves the kinematic root by "
+                        "more than this (m; 0 = off)")
+    p.add_argument("--guard-rounds", type=int,
+                   help="fall guard: at most this many more basin-hopping rounds per window (0 = off)")
     p.add_argument("--dtype", choices=("float64", "float32"),
                    help="precision of the simulation (float32: faster on a GPU)")
     p.add_argument("--max-contacts", type=int,
@@ -100,4 +105,11 @@ def settings_from(args):
             raise InputError("<command line>", f"--overlap-frames must be 0 or more, found {ov}.",
                              "pass 0 (no look-ahead) or a positive count of frames.", "overlap_frames")
         fixed["overlap_frames"] = ov
+    for name, flag in (("guard_root_m", "guard-root-m"), ("guard_rounds", "guard-rounds")):
+        v = getattr(args, name, None)
+        if v is not None and v < 0:
+            raise InputError("<command line>", f"--{flag} must be 0 (off) or more, found {v}.",
+                             "pass 0 to turn the fall guard off or a positive value.", name)
+        if v is not None:
+            fixed[name] = v
     return dataclasses.replace(PRESETS[args.preset], **fixed, **{k: v for k, v in given.items() if v is not None})

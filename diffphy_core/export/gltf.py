@@ -119,7 +119,7 @@ def export_glb(result, path, source: str = "physics", fps: float | None = None) 
         if meshes[i] is not None:
             node.mesh = _mesh(g, blob, meshes[i], f"{b}_capsules", mat_body)
         g.nodes.append(node)
-    for i, b in enumerate(skeleton.BODIES[1:], start=1):
+    for i, _b in enumerate(skeleton.BODIES[1:], start=1):
         g.nodes[skeleton.PARENT_INDEX[i]].children.append(i)
     scene_nodes = [0]
 

@@ -110,7 +110,7 @@ def _pick_people(frames: list[list[np.ndarray]]) -> np.ndarray:
         if prev is None:
             best = max(cands, key=lambda p: float(np.nansum(p[:, 2])))
         else:
-            def dist(p):
+            def dist(p, prev=prev):
                 ok = (p[:, 2] > 0) & (prev[:, 2] > 0)
                 return float(np.mean(np.linalg.norm(p[ok, :2] - prev[ok, :2], axis=1))) if ok.any() else np.inf
             ds = [dist(p) for p in cands]
