@@ -75,7 +75,7 @@ def demo_session() -> Session:
 
     from diffphy_core import synth
 
-    demo = Path(synth.ensure_builtin_demo())
+    demo = Path(synth.demo.ensure_builtin_demo())
     folder = demo.parent / "studio-demo"
     if (folder / SESSION_FILE).exists():
         s = Session.open(folder)

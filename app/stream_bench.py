@@ -106,7 +106,7 @@ def run_stream_bench(seconds: float = 1.0, iterations: int = 8, basin_steps: int
     if client == "chromium" and not CHROMIUM.exists():
         raise RuntimeError(f"{CHROMIUM} not found: apt-get install -y chromium (and pip install playwright)")
     tmp = Path(tempfile.mkdtemp(prefix="diffphy-stream-"))
-    demo = synth.make_demo(tmp / "demo", seed=0, seconds=seconds)
+    demo = synth.demo.make_demo(tmp / "demo", seed=0, seconds=seconds)
     p = argparse.ArgumentParser()
     main.add_arguments(p)
     args = p.parse_args(["--video", str(demo["video"]), "--estimates", str(demo["estimates"]),

@@ -268,7 +268,7 @@ def fit_offset(normal, centres, radii, k: int = 20, clip_m: float = 0.20) -> flo
 STILL_SPEED_M_S = 0.25
 #: the plane's height in the camera frame may wander about its mean by this much (m, one sigma)
 #: over this time scale (s): a monocular estimate floats and sinks as a whole (the noisy protocol's
-#: float is 3 cm over 0.6 s; synth.ErrorParams) and its depth errors move still feet along the line
+#: float is 3 cm over 0.6 s; synth.error_model.ErrorParams) and its depth errors move still feet along the line
 #: of sight, so footprints of different moments disagree in height by centimetres, while two feet
 #: of the same frame do not. 2 to 8 cm and 0.25 to 2 s moved no measured angle by more than 1 degree.
 HEIGHT_WANDER_M = 0.03

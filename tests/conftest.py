@@ -42,7 +42,7 @@ def demo_dir(tmp_path_factory) -> Path:
     from diffphy_core import synth
 
     out = tmp_path_factory.mktemp("demo")
-    synth.make_demo(out, seed=0, seconds=1.0)
+    synth.demo.make_demo(out, seed=0, seconds=1.0)
     return out
 
 

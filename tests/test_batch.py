@@ -28,10 +28,10 @@ def clips(tmp_path_factory):
     from diffphy_core import synth
 
     root = tmp_path_factory.mktemp("clips")
-    synth.make_demo(root / "walk_a", seed=0, seconds=0.5)  # estimates.npz + video.mp4 + ground_truth.npz
-    synth.make_demo(root / "walk_b", seed=1, seconds=0.5, video=False)
+    synth.demo.make_demo(root / "walk_a", seed=0, seconds=0.5)  # estimates.npz + video.mp4 + ground_truth.npz
+    synth.demo.make_demo(root / "walk_b", seed=1, seconds=0.5, video=False)
     tmp = tmp_path_factory.mktemp("demo_c")
-    synth.make_demo(tmp, seed=2, seconds=0.5, video=False)
+    synth.demo.make_demo(tmp, seed=2, seconds=0.5, video=False)
     (root / "more").mkdir()
     (tmp / "estimates.npz").rename(root / "more" / "walk_c.npz")
     (root / "more" / "broken.npz").write_bytes(b"not an npz at all")

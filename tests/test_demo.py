@@ -1,4 +1,4 @@
-"""`diffphy demo` / synth.make_demo / ensure_builtin_demo and the capsule renderer: files load with
+"""`diffphy demo` / synth.demo.make_demo / ensure_builtin_demo and the capsule renderer: files load with
 their readers (estimates.load, np.load, cv2), same seed -> same contents, rendered pixels land where
 the camera projects the body."""
 from __future__ import annotations
@@ -50,8 +50,8 @@ def test_demo_writes_loadable_estimates_and_ground_truth(demo_dir):
 
 
 def test_same_seed_gives_identical_arrays(demo_dir, tmp_path):
-    synth.make_demo(tmp_path / "a", seed=3, seconds=SECONDS)
-    synth.make_demo(tmp_path / "b", seed=4, seconds=SECONDS, video=False)
+    synth.demo.make_demo(tmp_path / "a", seed=3, seconds=SECONDS)
+    synth.demo.make_demo(tmp_path / "b", seed=4, seconds=SECONDS, video=False)
     for name in ("estimates.npz", "ground_truth.npz"):
         with np.load(demo_dir / name) as x, np.load(tmp_path / "a" / name) as y:
             assert sorted(x.files) == sorted(y.files)
@@ -105,10 +105,10 @@ def test_video_has_the_frames_and_shows_the_body_where_the_camera_sees_it(demo_d
 def test_rendering_is_deterministic_and_fast():
     import time
 
-    spec = synth.load_motion()
-    shape = synth.demo_body(spec)
-    q = synth.motion_qpos(spec, shape, 0.3)
-    Twc, K, size = synth.demo_camera(spec)
+    spec = synth.motion.load_motion()
+    shape = synth.motion.demo_body(spec)
+    q = synth.motion.motion_qpos(spec, shape, 0.3)
+    Twc, K, size = synth.motion.demo_camera(spec)
     t0 = time.perf_counter()
     a = list(render.render_frames(shape, q, Twc, K, size))
     dt = (time.perf_counter() - t0) / len(q)
@@ -120,23 +120,23 @@ def test_rendering_is_deterministic_and_fast():
 
 def test_builtin_demo_is_made_once_and_reused(tmp_path, monkeypatch):
     calls = []
-    real = synth.make_demo
+    real = synth.demo.make_demo
 
     def short(out, seed=0, **kw):
         calls.append(seed)
         return real(out, seed=seed, seconds=0.2)
 
-    monkeypatch.setattr(synth, "make_demo", short)
+    monkeypatch.setattr(synth.demo, "make_demo", short)
     monkeypatch.setenv("DIFFPHY_CACHE", str(tmp_path / "cache"))
-    d = synth.ensure_builtin_demo()
+    d = synth.demo.ensure_builtin_demo()
     assert d == tmp_path / "cache" / "demo"
     assert (d / "video.mp4").is_file() and estimates.load(d / "estimates.npz").n_frames == 6
     mtime = (d / "estimates.npz").stat().st_mtime_ns
-    assert synth.ensure_builtin_demo() == d and len(calls) == 1
+    assert synth.demo.ensure_builtin_demo() == d and len(calls) == 1
     assert (d / "estimates.npz").stat().st_mtime_ns == mtime
     # a half-written demo (file missing) is rebuilt
     (d / "ground_truth.npz").unlink()
-    assert synth.ensure_builtin_demo() == d and len(calls) == 2 and (d / "ground_truth.npz").is_file()
+    assert synth.demo.ensure_builtin_demo() == d and len(calls) == 2 and (d / "ground_truth.npz").is_file()
     assert not [p for p in d.parent.iterdir() if p.name.startswith(".demo-")]
 
 

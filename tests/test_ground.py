@@ -253,15 +253,15 @@ def test_standing_on_one_foot():
 
 def test_demo_ground_truth_ground():
     """The built-in demo's clean ground-truth motion (feet planted, a squat, a side step) seen by
-    its camera: the estimated ground is the demo's floor (synth.make_demo's world z = 0)."""
+    its camera: the estimated ground is the demo's floor (synth.demo.make_demo's world z = 0)."""
     import tempfile
 
     from diffphy_core import synth
 
     with tempfile.TemporaryDirectory() as d:
-        z = np.load(synth.make_demo(d, seed=0, video=False)["ground_truth"])
+        z = np.load(synth.demo.make_demo(d, seed=0, video=False)["ground_truth"])
         Twc, qw = z["world_from_camera"], z["qpos_world"]
-    shape = synth.demo_body(synth.load_motion())
+    shape = synth.motion.demo_body(synth.motion.load_motion())
     W = estimate_ground(shape, _to_camera(qw, Twc[:3, :3].T, Twc[:3, 3]))
     assert _angle_deg(W[2, :3], Twc[2, :3]) < 1.0
     assert abs(W[2, 3] - Twc[2, 3]) < 0.01
@@ -291,7 +291,7 @@ def _hop_in_place(tmp_path, seconds=2.0):
     """World poses (T, 71) at 30 fps and the body of a squat, a hop straight up (both feet 10 cm
     off the floor for about 0.2 s) and a landing squat, leaning forwards 20 degrees in the squats:
     no step, so every contact is the same two footprints, and the trunk is no guide to up. Made
-    with the demo's own generator (synth.motion_qpos keeps planted soles flat on z = 0)."""
+    with the demo's own generator (synth.motion.motion_qpos keeps planted soles flat on z = 0)."""
     import json
 
     from diffphy_core import synth
@@ -310,9 +310,9 @@ def _hop_in_place(tmp_path, seconds=2.0):
     }
     path = tmp_path / "hop.json"
     path.write_text(json.dumps(spec))
-    motion = synth.load_motion(path)
-    shape = synth.demo_body(motion)
-    return shape, synth.motion_qpos(motion, shape)
+    motion = synth.motion.load_motion(path)
+    shape = synth.motion.demo_body(motion)
+    return shape, synth.motion.motion_qpos(motion, shape)
 
 
 def _tilted_camera():
@@ -320,7 +320,7 @@ def _tilted_camera():
     hips and rolled 7 degrees about its optical axis."""
     from diffphy_core import synth
 
-    Twc = synth.look_at((2.8, -1.6, 2.0), (0.0, 0.0, 0.7))
+    Twc = synth.motion.look_at((2.8, -1.6, 2.0), (0.0, 0.0, 0.7))
     Twc[:3, :3] = Twc[:3, :3] @ Rotation.from_euler("z", 7.0, degrees=True).as_matrix()
     return Twc[:3, :3].T, Twc[:3, 3]
 
@@ -337,7 +337,7 @@ def test_hop_in_place_tilted_camera(tmp_path):
 
 def test_hop_in_place_monocular_errors(tmp_path):
     """The same hop as a monocular estimator returns it: the body 2 % too far or near, wandering
-    frame by frame along the line of sight (a random walk of 2 % per sqrt(s), as synth.ErrorParams),
+    frame by frame along the line of sight (a random walk of 2 % per sqrt(s), as synth.error_model.ErrorParams),
     and floating up and down by 3 cm (one sigma, over 0.6 s). Footprints of different frames then
     disagree in height by centimetres along the line of sight, which read as a slope 10 degrees off
     before the ground used still contacts with a wandering height; now within 3 degrees."""
@@ -367,7 +367,7 @@ def test_demo_noisy_estimates_ground():
     from diffphy_core.bench.accuracy import up_angle_deg
 
     with tempfile.TemporaryDirectory() as d:
-        paths = synth.make_demo(d, seed=0, video=False)
+        paths = synth.demo.make_demo(d, seed=0, video=False)
         est = estimates.load(paths["estimates"])
         Twc = np.load(paths["ground_truth"])["world_from_camera"]
     setup = pipeline.prepare(est)

@@ -15,18 +15,18 @@ SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 @pytest.fixture(scope="module")
 def clip():
     """3 s of the demo motion seen by the demo camera, perfect estimates (COCO-17 and ours)."""
-    spec = synth.load_motion()
-    shape = synth.demo_body(spec)
-    qpos = synth.motion_qpos(spec, shape, 3.0)
-    Twc, K, size = synth.demo_camera(spec)
+    spec = synth.motion.load_motion()
+    shape = synth.motion.demo_body(spec)
+    qpos = synth.motion.motion_qpos(spec, shape, 3.0)
+    Twc, K, size = synth.motion.demo_camera(spec)
     return shape, qpos, Twc, K, size, spec.fps
 
 
 def _est(clip, convention="diffphy22", noisy=False, seed=0):
     shape, qpos, Twc, K, size, fps = clip
-    est = synth.clean_estimates(shape, qpos, Twc, K, size, fps, convention)
+    est = synth.motion.clean_estimates(shape, qpos, Twc, K, size, fps, convention)
     if noisy:
-        est = synth.corrupt(est, np.random.default_rng(seed), synth.ErrorParams(), Twc)
+        est = synth.error_model.corrupt(est, np.random.default_rng(seed), synth.error_model.ErrorParams(), Twc)
     return est
 
 

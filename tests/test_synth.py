@@ -18,10 +18,10 @@ FPS = 30.0
 
 @pytest.fixture(scope="module")
 def demo():
-    spec = synth.load_motion()
-    shape = synth.demo_body(spec)
-    qpos = synth.motion_qpos(spec, shape)
-    Twc, K, size = synth.demo_camera(spec)
+    spec = synth.motion.load_motion()
+    shape = synth.motion.demo_body(spec)
+    qpos = synth.motion.motion_qpos(spec, shape)
+    Twc, K, size = synth.motion.demo_camera(spec)
     return spec, shape, qpos, Twc, K, size
 
 
@@ -94,11 +94,11 @@ def test_gt_has_a_swing_phase_a_squat_and_stays_balanced(demo, mj):
 
 def test_gt_joints_within_anatomical_limits_and_smooth(demo):
     _, _, qpos, _, _, _ = demo
-    rv = quat.log(synth.split_qpos(qpos)[2])
+    rv = quat.log(synth.motion.split_qpos(qpos)[2])
     lim = skeleton.joint_limits_array()
     assert np.all(rv >= lim[None, :, :, 0] - 1e-9) and np.all(rv <= lim[None, :, :, 1] + 1e-9)
     # no pose jumps: the body moves slowly (< 1 m/s), only the waving hand faster (< 3 m/s)
-    _, _, lm = body.forward_kinematics(synth.demo_body(synth.load_motion()), *synth.split_qpos(qpos))
+    _, _, lm = body.forward_kinematics(synth.motion.demo_body(synth.motion.load_motion()), *synth.motion.split_qpos(qpos))
     speed = np.linalg.norm(np.diff(lm, axis=0), axis=-1).max(0) * FPS
     arms = np.array([n.endswith(("elbow", "wrist")) for n in skeleton.LANDMARKS])
     assert speed[~arms].max() < 1.0 and speed[arms].max() < 3.0
@@ -112,7 +112,7 @@ def test_two_bone_ik_reaches_the_target_exactly():
     ankle = hip + np.stack([rng.uniform(-0.2, 0.2, T), rng.uniform(-0.2, 0.2, T), -rng.uniform(0.5, 0.75, T)], -1)
     yaw = rng.uniform(-0.5, 0.5, T)
     foot_R = quat.to_matrix(quat.exp(np.stack([0 * yaw, 0 * yaw, yaw], -1)))
-    hl, kl, al, reach = synth.two_bone_leg_ik(hip, hip_R, ankle, foot_R, 0.42, 0.40)
+    hl, kl, al, reach = synth.motion.two_bone_leg_ik(hip, hip_R, ankle, foot_R, 0.42, 0.40)
     assert np.all(reach < 1)
     R_thigh = hip_R @ hl
     R_shin = R_thigh @ kl
@@ -143,7 +143,7 @@ def test_keypoints_map_onto_mujoco_landmark_sites(demo, mj):
     cam = camera.invert_transform(Twc)
     sites_cam = camera.transform_points(cam, mj["sites"])
     for conv in ("blazepose33", "coco17", "diffphy22"):
-        est = synth.clean_estimates(shape, qpos, Twc, K, size, FPS, conv)
+        est = synth.motion.clean_estimates(shape, qpos, Twc, K, size, FPS, conv)
         lm3, lm2, _ = est.landmarks()
         ok = np.isfinite(lm3).all(-1)
         np.testing.assert_allclose(lm3[ok], sites_cam[ok], atol=1e-9)
@@ -151,7 +151,7 @@ def test_keypoints_map_onto_mujoco_landmark_sites(demo, mj):
         # by perspective, so they are checked in 3D only)
         single = np.array([len(skeleton.CONVENTION_MAPS[conv].get(n, [])) == 1 for n in skeleton.LANDMARKS])
         np.testing.assert_allclose(lm2[:, single], camera.project(sites_cam, K)[:, single], atol=1e-6)
-    bp = synth.keypoints_world(shape, qpos, "blazepose33")
+    bp = synth.motion.keypoints_world(shape, qpos, "blazepose33")
     names = skeleton.BLAZEPOSE33
     nose, eye = bp[:, names.index("nose")], bp[:, names.index("left_eye")]
     assert np.all(np.linalg.norm(nose - eye, axis=-1) < 0.06)
@@ -159,22 +159,22 @@ def test_keypoints_map_onto_mujoco_landmark_sites(demo, mj):
 
 
 def test_bad_motion_files_name_the_field(tmp_path):
-    raw = json.loads(synth.DEFAULT_MOTION_PATH.read_text())
+    raw = json.loads(synth.motion.DEFAULT_MOTION_PATH.read_text())
     raw["feet"]["r_ankle"]["y"] = [-0.1, -0.1, -0.6, -0.6, -0.6]  # out of the leg's reach
     p = tmp_path / "m.json"
     p.write_text(json.dumps(raw))
-    spec = synth.load_motion(p)
+    spec = synth.motion.load_motion(p)
     with pytest.raises(InputError) as e:
-        synth.motion_qpos(spec, synth.demo_body(spec))
+        synth.motion.motion_qpos(spec, synth.motion.demo_body(spec))
     assert "reach" in str(e.value) and e.value.field == "pelvis.drop"
     raw["pelvis"]["t"] = [0.0, 0.0] + raw["pelvis"]["t"][2:]
     p.write_text(json.dumps(raw))
     with pytest.raises(InputError) as e:
-        synth.load_motion(p)
+        synth.motion.load_motion(p)
     assert e.value.field == "pelvis.t"
     p.write_text("{not json")
     with pytest.raises(InputError):
-        synth.load_motion(p)
+        synth.motion.load_motion(p)
 
 
 # ---------------------------------------------------------------- error model
@@ -183,18 +183,18 @@ def clean_long(demo):
     """The demo clip tiled 20 times (1800 frames): enough samples for error statistics."""
     _, shape, qpos, Twc, K, size = demo
     q = np.concatenate([qpos, qpos[::-1]] * 10)
-    return synth.clean_estimates(shape, q, Twc, K, size, FPS), Twc
+    return synth.motion.clean_estimates(shape, q, Twc, K, size, FPS), Twc
 
 
-def only(**kw) -> synth.ErrorParams:
-    return dataclasses.replace(synth.ErrorParams.off(), **kw)
+def only(**kw) -> synth.error_model.ErrorParams:
+    return dataclasses.replace(synth.error_model.ErrorParams.off(), **kw)
 
 
 def test_corrupt_is_deterministic_per_seed(clean_long):
     clean, Twc = clean_long
-    a = synth.corrupt(clean, np.random.default_rng(7), synth.ErrorParams(), Twc)
-    b = synth.corrupt(clean, np.random.default_rng(7), synth.ErrorParams(), Twc)
-    c = synth.corrupt(clean, np.random.default_rng(8), synth.ErrorParams(), Twc)
+    a = synth.error_model.corrupt(clean, np.random.default_rng(7), synth.error_model.ErrorParams(), Twc)
+    b = synth.error_model.corrupt(clean, np.random.default_rng(7), synth.error_model.ErrorParams(), Twc)
+    c = synth.error_model.corrupt(clean, np.random.default_rng(8), synth.error_model.ErrorParams(), Twc)
     for f in ("keypoints_2d", "confidence_2d", "joints_3d"):
         np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
         assert not np.array_equal(np.nan_to_num(getattr(a, f)), np.nan_to_num(getattr(c, f)))
@@ -202,14 +202,14 @@ def test_corrupt_is_deterministic_per_seed(clean_long):
 
 def test_no_error_leaves_keypoints_exact(clean_long):
     clean, Twc = clean_long
-    n = synth.corrupt(clean, np.random.default_rng(0), synth.ErrorParams.off(), Twc)
+    n = synth.error_model.corrupt(clean, np.random.default_rng(0), synth.error_model.ErrorParams.off(), Twc)
     np.testing.assert_allclose(n.joints_3d, clean.joints_3d, atol=1e-12)
     np.testing.assert_array_equal(n.keypoints_2d, clean.keypoints_2d)
 
 
 def test_3d_and_2d_jitter_sigma(clean_long):
     clean, Twc = clean_long
-    n = synth.corrupt(clean, np.random.default_rng(1), only(jitter_3d_m=0.02, jitter_2d_px=3.0), Twc)
+    n = synth.error_model.corrupt(clean, np.random.default_rng(1), only(jitter_3d_m=0.02, jitter_2d_px=3.0), Twc)
     e3 = n.joints_3d - clean.joints_3d
     assert abs(e3.std() / 0.02 - 1) < 0.2 and abs(e3.mean()) < 0.002
     e2 = n.keypoints_2d - clean.keypoints_2d
@@ -222,7 +222,7 @@ def test_3d_and_2d_jitter_sigma(clean_long):
 
 def test_confidence_lower_for_occluded_and_badly_placed_points(clean_long):
     clean, Twc = clean_long
-    n = synth.corrupt(clean, np.random.default_rng(2), only(jitter_2d_px=3.0, outlier_fraction=0.02), Twc)
+    n = synth.error_model.corrupt(clean, np.random.default_rng(2), only(jitter_2d_px=3.0, outlier_fraction=0.02), Twc)
     err = np.linalg.norm(n.keypoints_2d - clean.keypoints_2d, axis=-1)
     depth = clean.joints_3d[..., 2]
     occ = depth > np.median(depth, 1, keepdims=True) + 0.08
@@ -238,7 +238,7 @@ def test_confidence_lower_for_occluded_and_badly_placed_points(clean_long):
 
 def test_dropped_frames_fraction_and_format(clean_long, tmp_path):
     clean, Twc = clean_long
-    n = synth.corrupt(clean, np.random.default_rng(3), only(drop_fraction=0.05, drop_burst_frames=3), Twc)
+    n = synth.error_model.corrupt(clean, np.random.default_rng(3), only(drop_fraction=0.05, drop_burst_frames=3), Twc)
     dropped = n.confidence_2d.max(1) == 0
     assert dropped.sum() == round(0.05 * clean.n_frames)
     assert np.isnan(n.keypoints_2d[dropped]).all() and np.isnan(n.joints_3d[dropped]).all()
@@ -252,7 +252,7 @@ def test_dropped_frames_fraction_and_format(clean_long, tmp_path):
 
 def test_swapped_frames_exchange_left_and_right(clean_long):
     clean, Twc = clean_long
-    n = synth.corrupt(clean, np.random.default_rng(4), only(swap_fraction=0.03), Twc)
+    n = synth.error_model.corrupt(clean, np.random.default_rng(4), only(swap_fraction=0.03), Twc)
     names = skeleton.BLAZEPOSE33
     L, R = names.index("left_wrist"), names.index("right_wrist")
     moved = np.abs(n.keypoints_2d - clean.keypoints_2d).max((1, 2)) > 1e-9
@@ -265,7 +265,7 @@ def test_swapped_frames_exchange_left_and_right(clean_long):
 
 def test_depth_error_lies_along_the_camera_ray(clean_long):
     clean, Twc = clean_long
-    n = synth.corrupt(clean, np.random.default_rng(5), only(depth_bias_frac=0.05, depth_walk_frac_per_sqrt_s=0.05), Twc)
+    n = synth.error_model.corrupt(clean, np.random.default_rng(5), only(depth_bias_frac=0.05, depth_walk_frac_per_sqrt_s=0.05), Twc)
     e = n.joints_3d - clean.joints_3d
     ray = clean.joints_3d / np.linalg.norm(clean.joints_3d, axis=-1, keepdims=True)
     along = np.sum(e * ray, -1)
@@ -284,11 +284,11 @@ def test_depth_error_lies_along_the_camera_ray(clean_long):
 
 def test_depth_bias_and_walk_statistics(demo):
     spec, shape, qpos, Twc, K, size = demo
-    clean = synth.clean_estimates(shape, qpos, Twc, K, size, FPS)
+    clean = synth.motion.clean_estimates(shape, qpos, Twc, K, size, FPS)
     T = clean.n_frames
     first, growth = [], []
     for seed in range(300):
-        n = synth.corrupt(clean, np.random.default_rng(seed), only(depth_bias_frac=0.05, depth_walk_frac_per_sqrt_s=0.04), Twc)
+        n = synth.error_model.corrupt(clean, np.random.default_rng(seed), only(depth_bias_frac=0.05, depth_walk_frac_per_sqrt_s=0.04), Twc)
         s = np.linalg.norm(n.joints_3d.mean(1), axis=-1) / np.linalg.norm(clean.joints_3d.mean(1), axis=-1) - 1
         first.append(s[0])
         growth.append(s[-1] - s[0])
@@ -299,7 +299,7 @@ def test_depth_bias_and_walk_statistics(demo):
 
 def test_drift_is_horizontal_and_at_the_given_speed(clean_long):
     clean, Twc = clean_long
-    n = synth.corrupt(clean, np.random.default_rng(6), only(drift_m_per_s=0.05), Twc)
+    n = synth.error_model.corrupt(clean, np.random.default_rng(6), only(drift_m_per_s=0.05), Twc)
     e_w = (camera.transform_points(Twc, n.joints_3d) - camera.transform_points(Twc, clean.joints_3d)).mean(1)
     t = np.arange(clean.n_frames) / FPS
     np.testing.assert_allclose(e_w[:, 2], 0, atol=1e-9)
@@ -308,7 +308,7 @@ def test_drift_is_horizontal_and_at_the_given_speed(clean_long):
 
 def test_float_is_vertical_smooth_and_has_the_given_sigma(clean_long):
     clean, Twc = clean_long
-    n = synth.corrupt(clean, np.random.default_rng(7), only(float_m=0.04, float_timescale_s=0.5), Twc)
+    n = synth.error_model.corrupt(clean, np.random.default_rng(7), only(float_m=0.04, float_timescale_s=0.5), Twc)
     e_w = camera.transform_points(Twc, n.joints_3d) - camera.transform_points(Twc, clean.joints_3d)
     np.testing.assert_allclose(e_w[..., :2], 0, atol=1e-9)
     z = e_w[:, 0, 2]
@@ -320,7 +320,7 @@ def test_float_is_vertical_smooth_and_has_the_given_sigma(clean_long):
 
 def test_lean_rotates_the_body_about_its_feet(clean_long):
     clean, Twc = clean_long
-    n = synth.corrupt(clean, np.random.default_rng(8), only(lean_rad=0.05), Twc)
+    n = synth.error_model.corrupt(clean, np.random.default_rng(8), only(lean_rad=0.05), Twc)
     names = skeleton.BLAZEPOSE33
     a = camera.transform_points(Twc, clean.joints_3d)
     b = camera.transform_points(Twc, n.joints_3d)
@@ -338,7 +338,7 @@ def test_lean_rotates_the_body_about_its_feet(clean_long):
 
 def test_foot_skate_moves_only_the_feet(clean_long):
     clean, Twc = clean_long
-    n = synth.corrupt(clean, np.random.default_rng(9), only(skate_m_per_frame=0.005), Twc)
+    n = synth.error_model.corrupt(clean, np.random.default_rng(9), only(skate_m_per_frame=0.005), Twc)
     names = skeleton.BLAZEPOSE33
     e_w = camera.transform_points(Twc, n.joints_3d) - camera.transform_points(Twc, clean.joints_3d)
     np.testing.assert_allclose(e_w[..., 2], 0, atol=1e-9)
@@ -352,7 +352,7 @@ def test_foot_skate_moves_only_the_feet(clean_long):
 
 def test_corrupt_without_camera_uses_a_level_world(clean_long):
     clean, _ = clean_long
-    n = synth.corrupt(clean, np.random.default_rng(10), only(float_m=0.03), None)
+    n = synth.error_model.corrupt(clean, np.random.default_rng(10), only(float_m=0.03), None)
     e = n.joints_3d - clean.joints_3d
     # up in a level camera's world is -y of the camera: float moves points along camera y only
     np.testing.assert_allclose(e[..., [0, 2]], 0, atol=1e-9)

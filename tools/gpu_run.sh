@@ -36,7 +36,7 @@ from diffphy_core import synth, estimates, pipeline, metrics
 from diffphy_core.optimize import Settings
 out = Path(sys.argv[1]); kw = json.loads(sys.argv[2]) if len(sys.argv) > 2 else {}
 seconds = kw.pop("seconds", 4.0)
-d = out / "demo"; synth.make_demo(d, seed=0, seconds=seconds, **({} if True else {}))
+d = out / "demo"; synth.demo.make_demo(d, seed=0, seconds=seconds, **({} if True else {}))
 est = estimates.load(d / "estimates.npz"); ref = estimates.load(d / "ground_truth.npz")
 s = Settings(**kw)
 t = time.time()

@@ -3,7 +3,7 @@
 The mocap's landmarks, resampled to VIDEO_FPS, are seen by a virtual static camera
 (importers.bvh.mocap_to_estimates): that gives clean 3D (camera frame) and 2D estimates. Protocol
 `clean` reconstructs from them directly (the paper's "mocap as input" experiment); `noisy` first
-corrupts them with the error model synth.corrupt (seeded). Either way the clean estimates are the
+corrupts them with the error model synth.error_model.corrupt (seeded). Either way the clean estimates are the
 reference for the 3D errors and their 2D keypoints for MPJPE-2d (the true image positions, not the
 corrupted ones). The ground is estimated by the pipeline (eq. 1) as for a video; its angle to the
 mocap's true vertical is reported as ground_angle_deg.
@@ -169,9 +169,10 @@ def mocap_estimates(path, start_s: float, seconds: float):
 
 
 def corrupt(clean, seed: int, world_from_camera: np.ndarray):
-    """synth.corrupt with its default error model, in the mocap's world (its floor and up axis)."""
-    synth = _require("diffphy_core.synth", "the noisy protocol")
-    return synth.corrupt(clean, np.random.default_rng(seed), synth.ErrorParams(), world_from_camera=world_from_camera)
+    """synth.error_model.corrupt with its default error model, in the mocap's world (its floor and up axis)."""
+    error_model = _require("diffphy_core.synth.error_model", "the noisy protocol")
+    return error_model.corrupt(clean, np.random.default_rng(seed), error_model.ErrorParams(),
+                               world_from_camera=world_from_camera)
 
 
 def make_inputs(mocap: Path, protocol: str, seconds: float, start_s: float, seed: int):
@@ -205,7 +206,7 @@ def register(bsub) -> None:
     p = bsub.add_parser("accuracy", help="accuracy on motion capture seen by a virtual camera (clean or noisy input)")
     p.add_argument("--mocap", type=Path, required=True, help="BVH motion capture file")
     p.add_argument("--protocol", choices=("clean", "noisy"), default="clean",
-                   help="clean: the mocap's own 2D/3D as input; noisy: corrupted by synth.corrupt (--seed)")
+                   help="clean: the mocap's own 2D/3D as input; noisy: corrupted by synth.error_model.corrupt (--seed)")
     p.add_argument("--seconds", type=float, default=2.0, help="length of the clip to reconstruct (s)")
     p.add_argument("--start-s", type=float, default=1.0,
                    help="start of the clip in the mocap (s); the default skips the first second, where CMU files "

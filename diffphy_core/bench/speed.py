@@ -83,7 +83,7 @@ def run_speed(window_steps: int = 960, sim_dt_s: float = 0.001, batches=(1, 8, 6
     import tempfile
 
     tmp = Path(tempfile.mkdtemp(prefix="diffphy-bench-"))
-    synth.make_demo(tmp, seed=0, seconds=demo_seconds)
+    synth.demo.make_demo(tmp, seed=0, seconds=demo_seconds)
     est = load(tmp / "estimates.npz")
     if solver_iterations is None:
         solver_iterations = Settings.solver_iterations

@@ -11,7 +11,7 @@ def register(sub) -> None:
         "demo", help="write a synthetic demo: video.mp4, estimates.npz (with estimator-like errors), ground_truth.npz",
         description="Render a procedural motion (squat, weight shift, side step, wave) of the capsule body "
                     "filmed by a static virtual camera, and write the kinematic estimates an estimator would give "
-                    "(error model of diffphy_core.synth.ErrorParams) beside the exact ground truth.")
+                    "(error model of diffphy_core.synth.error_model.ErrorParams) beside the exact ground truth.")
     p.add_argument("--out", required=True, type=Path, help="output folder (created if missing)")
     p.add_argument("--seed", type=int, default=0, help="seed of the error model (default 0); same seed, same files")
     p.add_argument("--seconds", type=float, default=None, help="clip length in seconds (default: the whole motion, 3 s)")
@@ -27,7 +27,7 @@ def run(args) -> int:
 
     if args.out.exists() and not args.out.is_dir():
         raise InputError(args.out, "exists and is not a folder.", "pass a folder for --out.", "--out")
-    paths = synth.make_demo(args.out, seed=args.seed, seconds=args.seconds, motion_path=args.motion,
+    paths = synth.demo.make_demo(args.out, seed=args.seed, seconds=args.seconds, motion_path=args.motion,
                             convention=args.convention, video=not args.no_video)
     for key, p in paths.items():
         print(f"{key:13s} {p}")
