@@ -6,9 +6,7 @@ GUI callbacks (viser's thread pool) only record edits in the Session or set flag
 from __future__ import annotations
 
 import dataclasses
-import io
 import time
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +19,7 @@ from diffphy_core.errors import DiffPhyError, InputError
 from diffphy_core.scene import Box, Scene
 from diffphy_core.session import Session
 
-from . import core, panels
+from . import core, exports, panels, recording, uploads
 from .frames import FrameSource, draw_bad_banner, draw_points
 from .state import Tracks, UiState
 from .view import SceneView
@@ -36,14 +34,6 @@ ESTIMATING = "the poses of the uploaded video are being estimated; the clip chan
 PARTIAL_RESULT = "results/cancelled.npz"
 
 
-def _exporters() -> dict:
-    try:
-        from diffphy_core.export import EXPORTERS
-    except ImportError:
-        return {}
-    return dict(EXPORTERS)
-
-
 class Studio:
     def __init__(self, server: viser.ViserServer, session: Session, max_upload_bytes: int = 500_000_000,
                  tracks: Tracks | None = None):
@@ -51,7 +41,7 @@ class Studio:
         self.session = session
         self.max_upload_bytes = int(max_upload_bytes)
         self.ui = UiState()
-        self.exporters = _exporters()
+        self.exporters = exports.available_exporters()
         self.tracks: Tracks = tracks if tracks is not None else core.build_tracks(session)
         self.ui.fps = float(self.tracks.est.fps)
         self.frames = FrameSource(session.video_path, self.tracks.est.image_size)
@@ -61,7 +51,7 @@ class Studio:
         self.estimator = EstimateWorker(self._on_estimate_progress, self._on_estimate_done)
         self._estimate_progress: tuple[int, int] | None = None  # (frames done, total) while estimating
         #: uploads that fit no partner yet, by kind ("video", "estimates"): loaded once their pair arrives
-        self.pending: dict[str, PendingInput] = {}
+        self.pending: dict[str, uploads.PendingInput] = {}
         self._last_advance = time.time()
         self._last_shown = 0.0
         self._run_shown = -1
@@ -543,44 +533,19 @@ class Studio:
         finally:
             self._sync_fields()
 
-    # ------------------------------------------------------------ export / upload
+    # ------------------------------------------------------------ export / record / upload
     def _export(self, client, fmt: str) -> None:
-        res = self.tracks.result
-        if res is None:
-            raise InputError(None, "there is no reconstruction to export yet.", "press Reconstruct first.")
-        out = self.session.folder / "exports"
-        out.mkdir(exist_ok=True)
-        from diffphy_core.export import SUFFIX
-
-        # the ending `diffphy export` gives the format (MJCF: .xml, which MuJoCo's tools expect)
-        paths = self.exporters[fmt](res, out / f"motion{SUFFIX.get(fmt, '.' + fmt)}", "physics", res.fps)
-        paths = [Path(p) for p in paths]
-        if len(paths) == 1:
-            name, data = paths[0].name, paths[0].read_bytes()
-        else:
-            buf = io.BytesIO()
-            with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
-                for p in paths:
-                    z.write(p, p.name)
-            name, data = f"motion_{fmt}.zip", buf.getvalue()
-        (client or self._any_client()).send_file_download(name, data, save_immediately=True)
+        name, data = exports.export_download(self.tracks.result, fmt, self.exporters, self.session.folder / "exports")
+        self._send(client, name, data)
 
     def _record(self, client) -> None:
         """Play the clip once into a .viser recording (viewable offline with viser's player)."""
-        ser = self.server.get_scene_serializer()
-        with self.ui.lock:
-            tr = self.tracks
-            frame0 = self.ui.frame
-            for t in range(tr.n_frames):
-                self.ui.frame = t
-                self.view.show_frame(tr, self.ui, None)
-                ser.insert_sleep(1.0 / max(self.ui.fps, 1.0))
-            self.ui.frame = frame0
-            self.ui.frame_dirty = True
-        (client or self._any_client()).send_file_download("studio_recording.viser", ser.serialize(), save_immediately=True)
+        data = recording.record_clip(self.server, self.view, self.ui, lambda: self.tracks)
+        self._send(client, recording.FILE_NAME, data)
 
-    def _any_client(self):
-        return next(iter(self.server.get_clients().values()))
+    def _send(self, client, name: str, data: bytes) -> None:
+        """A download to the client that asked (None: the first connected one)."""
+        (client or next(iter(self.server.get_clients().values()))).send_file_download(name, data, save_immediately=True)
 
     def _upload(self, client, upload, kind: str) -> None:
         """An uploaded video or estimates file, either first: each is validated on its own, then
@@ -588,56 +553,19 @@ class Studio:
         fits neither waits in `self.pending` and the loaded clip stays until a consistent pair exists."""
         if not upload.name:
             return
-        path = self.session.store_upload(upload.name, upload.content, self.max_upload_bytes)
-        from diffphy_core import video
-
-        if kind == "video":
-            info = video.probe(path)
-            item = PendingInput("video", path, path.name, info.n_frames, info.fps)
-        else:
-            est = load_any_estimates(path)
-            npz = path.with_suffix(".npz") if path.suffix != ".npz" else path
-            if npz != path:
-                estimates_mod.save(est, npz)
-            item = PendingInput("estimates", npz, path.name, est.n_frames, est.fps)
-        other = "estimates" if kind == "video" else "video"
-        waiting = self.pending.get(other)
-        loaded = self._loaded_input(other)
-        for partner in (waiting, loaded):
-            if partner is None or not item.fits(partner):
-                continue
-            paths = {f"{kind}_path": item.path}
-            if partner is waiting:
-                paths[f"{other}_path"] = waiting.path
-            self._replace_inputs(client, **paths)
-            self.pending.pop(kind, None)
-            if partner is waiting:
-                self.pending.pop(other, None)
-            self._sync_fields()
-            return
-        if loaded is None and other == "video":  # a project without video: estimates alone make a clip
-            self._replace_inputs(client, estimates_path=item.path)
-            self.pending.pop(kind, None)
+        item = uploads.read_upload(self.session, upload, kind, self.max_upload_bytes)
+        other = uploads.PARTNER[kind]
+        pairing = uploads.pair(item, self.pending.get(other), uploads.loaded_input(self.session, self.tracks, other),
+                               self.tracks.n_frames)
+        if pairing.paths is not None:
+            self._replace_inputs(client, **pairing.paths)
+            for k in pairing.settled:
+                self.pending.pop(k, None)
             self._sync_fields()
             return
         self.pending[kind] = item
         self._sync_fields()
-        vid, est = (item, waiting or loaded) if kind == "video" else (waiting or loaded, item)
-        self.notify(client, f"{item.name}: waiting for its {'estimates' if kind == 'video' else 'video'}",
-                    mismatch_message(vid, est, item, self.tracks.n_frames), "yellow")
-
-    def _loaded_input(self, kind: str) -> "PendingInput | None":
-        """The clip's current video or estimates, described like an upload (None: no video)."""
-        if kind == "estimates":
-            return PendingInput("estimates", self.session.estimates_path, Path(self.session.estimates_name).name,
-                                self.tracks.n_frames, float(self.tracks.est.fps), loaded=True)
-        if self.session.video_path is None:
-            return None
-        from diffphy_core import video
-
-        info = video.probe(self.session.video_path)
-        return PendingInput("video", self.session.video_path, Path(self.session.video_name).name, info.n_frames,
-                            info.fps, loaded=True)
+        self.notify(client, pairing.title, pairing.message, "yellow")
 
     def _replace_inputs(self, client, **paths) -> None:
         """Switch inputs; if the new clip cannot be prepared, go back to the old one untouched."""
@@ -810,65 +738,3 @@ def loaded_message(result, path) -> str:
     loss = np.asarray(result.loss_history, float)
     best = f"; best loss {np.nanmin(loss):.4g}" if loss.size and np.isfinite(loss).any() else ""
     return f"Loaded the result {describe(result, path)}: a {kind}{best}. Press Reconstruct to run again."
-
-
-@dataclasses.dataclass
-class PendingInput:
-    """A video or estimates file (uploaded, or the clip's own when loaded=True), with what pairing needs."""
-    kind: str  # "video" | "estimates"
-    path: Path
-    name: str
-    n_frames: int
-    fps: float
-    loaded: bool = False
-
-    def fits(self, other: "PendingInput") -> bool:
-        # the tolerance of estimates.validate(n_video_frames=...): decoders disagree on a last frame
-        return abs(self.n_frames - other.n_frames) <= 1
-
-
-def mismatch_message(vid: PendingInput, est: PendingInput, new: PendingInput, n_loaded: int) -> str:
-    """Why a video and estimates do not make a clip, and what to do, for a user who uploaded `new`."""
-    nv, fv, ne, fe = vid.n_frames, vid.fps, est.n_frames, est.fps
-    dv, de = nv / fv, ne / fe
-
-    def desc(x):
-        whose = "the loaded clip's " if x.loaded else ""
-        verb = "has" if x.kind == "video" else "have"
-        return f"{whose}{x.kind} `{x.name}` {verb} {x.n_frames} frames ({x.n_frames / x.fps:.2f} s at {x.fps:g} fps)"
-
-    first = desc(vid)
-    text = (f"{first[:1].upper()}{first[1:]} but {desc(est)}, so they are not loaded together. "
-            f"`{new.name}` is kept: upload the matching {'estimates' if new.kind == 'video' else 'video'} and the pair "
-            f"loads; until then the clip in use ({n_loaded} frames) stays as it is. Fix: ")
-    if abs(dv - de) <= 1.5 / min(fv, fe) and abs(fv - fe) > 0.01:
-        text += (f"both last {dv:.2f} s, so the estimates were made at {fe:g} fps: resample the video to that rate "
-                 f"(`ffmpeg -i {vid.name} -r {fe:g} out.mp4`) and upload it, or estimate again from this video.")
-    elif nv > ne:
-        text += (f"the video is {nv - ne} frames longer: if the estimates cover its start, trim it to {ne} frames "
-                 f"(`ffmpeg -i {vid.name} -frames:v {ne} out.mp4`); else make estimates from this video "
-                 f"(`diffphy estimate {vid.name} --out est.npz`).")
-    else:
-        text += (f"the estimates have {ne - nv} frames more than the video: upload the video they were made from "
-                 f"({ne} frames), or make estimates from `{vid.name}` (`diffphy estimate {vid.name} --out est.npz`).")
-    return text
-
-
-def load_any_estimates(path: Path):
-    """Estimates from any format the importers read: our .npz first, then each importer."""
-    if path.suffix == ".npz":
-        try:
-            return estimates_mod.load(path)
-        except InputError as first:
-            try:
-                from diffphy_core.importers import mediapipe_video
-
-                return mediapipe_video.load_mediapipe_npz(path)
-            except (InputError, ImportError, KeyError):
-                raise first from None
-    if path.suffix == ".json":
-        raise InputError(path, "COCO/OpenPose JSON needs the video's fps and size.",
-                         "convert it with `diffphy import coco17 FILE.json --fps F --width W --height H --out est.npz` "
-                         "(OpenPose: `diffphy import openpose FOLDER ...`) and upload the .npz.")
-    raise InputError(path, f"unknown estimates format '{path.suffix}'.",
-                     "upload a DiffPhy estimates .npz (see README 'Formats'), or make one with `diffphy estimate VIDEO --out est.npz` / `diffphy import FORMAT FILE --out est.npz`.")

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app import auth, main, meshes, panels, studio, worker
+from app import auth, main, meshes, panels, studio, uploads, worker
 from app.state import RunStatus
 from diffphy_core import body
 from diffphy_core.errors import InputError
@@ -141,11 +141,11 @@ def test_unknown_upload_formats_are_explained(tmp_path):
     p = tmp_path / "clip.txt"
     p.write_text("hello")
     with pytest.raises(InputError, match="unknown estimates format"):
-        studio.load_any_estimates(p)
+        uploads.load_any_estimates(p)
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a zip")
     with pytest.raises(InputError):
-        studio.load_any_estimates(bad)
+        uploads.load_any_estimates(bad)
 
 
 def test_worker_refuses_a_second_run_and_cancels(monkeypatch):
