@@ -27,6 +27,7 @@ import numpy as np
 from . import basin, quat, skeleton
 from .errors import Cancelled
 from .losses import LossWeights
+from .stitch import Checkpoint, OptimizeResult, Stitcher
 
 
 @dataclasses.dataclass
@@ -451,51 +452,6 @@ def _window_args(setup, plan: WindowPlan, start: int, base_q0, base_v0, free_ini
             setup.kin_qpos_frames[sl], setup.keypoints_2d[sl], setup.confidence[sl], mask, np.float64(join_weight))
 
 
-@dataclasses.dataclass
-class Checkpoint:
-    """The clip's state after its last finished window: enough to go on from the next window.
-
-    fingerprint ties it to one setup, settings and window plan (`run_fingerprint`); arrays as in
-    `optimize`'s result: per-frame qpos (T, 71) / qvel (T, 54) so far and the per-step states and
-    targets of the finished windows."""
-
-    fingerprint: str
-    windows_done: int
-    qpos_frames: np.ndarray
-    state_q: np.ndarray
-    state_v: np.ndarray
-    step_q: np.ndarray
-    step_v: np.ndarray
-    step_u: np.ndarray
-    history: np.ndarray
-    join_jumps_m: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))  # per finished window
-    last_x: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))  # the last window's best point
-
-    def save(self, path) -> None:
-        """Write-then-rename, so a kill mid-write leaves the previous checkpoint intact."""
-        import io
-
-        from .atomic import write_atomic
-
-        buf = io.BytesIO()
-        np.savez(buf, **{k: np.asarray(v) for k, v in dataclasses.asdict(self).items()})
-        write_atomic(path, buf.getvalue())
-
-    @staticmethod
-    def load(path) -> "Checkpoint":
-        from .errors import InputError
-
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                d = {f.name: z[f.name] for f in dataclasses.fields(Checkpoint) if f.name in z.files or
-                     f.default_factory is dataclasses.MISSING}
-        except (OSError, ValueError, KeyError) as e:
-            raise InputError(str(path), f"not a reconstruction checkpoint ({e}).",
-                             "delete it to start the reconstruction from the beginning.") from None
-        d["fingerprint"], d["windows_done"] = str(d["fingerprint"]), int(d["windows_done"])
-        return Checkpoint(**d)
-
-
 def run_fingerprint(setup, settings: Settings, plan: WindowPlan) -> str:
     """Hash of everything a window's result depends on (inputs, body, scene, settings but the
     optimiser mode, plan): a checkpoint resumes only the run that wrote it."""
@@ -514,10 +470,11 @@ def run_fingerprint(setup, settings: Settings, plan: WindowPlan) -> str:
 
 def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | None = None,
              cancel: Callable[[], bool] | None = None, objective: WindowObjective | None = None,
-             resume: Checkpoint | None = None, on_window: Callable[[Checkpoint], None] | None = None):
-    """Run windowed Basin-BFGS. Returns dict with per-step qpos/qvel/targets, per-frame qpos,
-    loss history and whether it was cancelled. Cancel keeps the best result so far (the rest of
-    the clip is then simulated with the kinematic targets).
+             resume: Checkpoint | None = None, on_window: Callable[[Checkpoint], None] | None = None) -> OptimizeResult:
+    """Run windowed Basin-BFGS, one window after the other (`_solve_window`). Returns the stitched
+    per-step qpos/qvel/targets, per-frame qpos, loss history and whether it was cancelled
+    (stitch.OptimizeResult). Cancel keeps the best result so far (the rest of the clip is then
+    simulated with the kinematic targets).
 
     on_window receives a Checkpoint after each finished window; `resume` (one such checkpoint of
     the same run) skips the windows it holds. Each window draws its basin-hopping perturbations
@@ -535,17 +492,8 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
     guess = first_guess_knots(setup, settings, obj.model)
     prev: tuple[int, np.ndarray] | None = None
     fingerprint = run_fingerprint(setup, settings, plan) if (resume is not None or on_window is not None) else ""
-    n = plan.steps_per_frame
     t0 = time.time()
-    qpos_frames = setup.kin_qpos_frames.copy()
-    state_q = np.zeros((T, 71))
-    state_v = np.zeros((T, 54))
-    step_q, step_v, step_u = [], [], []
-    history: list[float] = []
-    jumps: list[float] = []  # root distance (m) of each window's start from its predecessor's state there
-    guarded: set[int] = set()  # windows the fall guard searched again
-    cancelled = nonfinite = False
-    base_q0, base_v0 = setup.kin_qpos_frames[0], setup.kin_qvel_frames[0]
+    stitch = Stitcher(plan, setup.kin_qpos_frames)
     first = 0
     if resume is not None:
         if resume.fingerprint != fingerprint:
@@ -554,111 +502,96 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
         first = resume.windows_done
         if first and settings.warm_start and resume.last_x.size:
             prev = (plan.starts[first - 1], resume.last_x)
-        qpos_frames, state_q, state_v = resume.qpos_frames.copy(), resume.state_q.copy(), resume.state_v.copy()
-        step_q, step_v, step_u = [resume.step_q], [resume.step_v], [resume.step_u]
-        history = list(resume.history)
-        jumps = list(resume.join_jumps_m)
-    stop = plan.starts[first - 1] + plan.frames if first else 0
-
-    for wi, start in enumerate(plan.starts):
-        if wi < first:
-            continue
-        rng = np.random.default_rng([settings.seed, wi])
-        soft = wi > 0 and settings.join == "soft"
-        free = wi == 0 or soft
-        if wi > 0:
-            base_q0, base_v0 = state_q[start], state_v[start]
-        args = _window_args(setup, plan, start, base_q0, base_v0, free, 1.0 if soft else 0.0)
-        counters = {"basin": 0, "iter": 0}
-
-        def on_best(ev):
-            if progress is not None:
-                cur = qpos_frames.copy()
-                cur[start: start + plan.frames + 1] = ev.best_frames
-                progress(Progress(wi, len(plan.starts), counters["basin"], counters["iter"], ev.evaluations,
-                                  ev.best_f, ev.best_f, cur, time.time() - t0))
-
-        def on_step(basin_index, steps_taken):
-            counters["basin"], counters["iter"] = basin_index, steps_taken
-            history.append(ev.best_f)
-
-        def perturb(x, rng):
-            x = x.copy()
-            x[: obj.n_knot] += smooth_noise(rng, plan.frames + 1, 48, settings.basin_stepsize_rad,
-                                            settings.basin_smooth_frames).reshape(-1)
-            if free:
-                x[obj.n_knot:] += rng.normal(0, 0.1 * settings.basin_stepsize_rad, 108)
-            return x
-
-        mask = None
-        if not free:
-            mask = np.ones(obj.n_vars)
-            mask[obj.n_knot:] = 0.0
-        ev = basin.Evaluator(lambda x: _single(obj, x, args), lambda X: obj.value_and_grad_rows(X, args),
-                             basin.batch_rows(settings), cancel, on_best, mask)
-        x0 = window_start_point(obj.n_vars, plan, start, guess, prev if settings.warm_start else None)
-        kin_root = args[3][:, :3]
-        try:
-            basin.basin_hopping(ev, x0, settings, rng, perturb, on_step)
-            for extra in range(settings.guard_rounds if settings.guard_root_m > 0 else 0):
-                if ev.best_frames is None or window_root_error_m(ev.best_frames, kin_root) <= settings.guard_root_m:
-                    break
-                guarded.add(wi)
-                # a fresh start from the best point (new curvature pairs, new perturbations): the
-                # window's search had stalled on a contact kink or in a basin that drifts
-                basin.basin_hopping(ev, ev.best_x, settings, np.random.default_rng([settings.seed, wi, extra + 1]),
-                                    perturb, on_step)
-        except Cancelled:
-            cancelled = True
-        best = {"f": ev.best_f, "aux": ev.best_aux}
-        if best["aux"] is None:
-            # a batched search keeps no rollouts: simulate its best point (or, cancelled before the
-            # first evaluation, the start point)
-            if ev.best_x is None:
-                # loss + gradient, not the forward alone: that one may never have been compiled, and
-                # compiling it made a cancel between windows take 16 s in the studio
-                f0, _, aux0 = obj.value_and_grad(x0, args)
-                best["f"], best["aux"] = f0, aux0
-            else:
-                best["aux"] = obj.value_and_grad(ev.best_x, args)[2]
-        prev = (start, np.asarray(ev.best_x if ev.best_x is not None else x0))
-        if not np.isfinite(best["f"]):
-            # every point of this window simulated to NaN/inf: keep the finished windows (the rest of
-            # the clip stays kinematic, as after a cancel) and say so, rather than go on from NaN
-            nonfinite = True
-            break
-        qf, vf, _, u, q_before, v_before = (np.asarray(a) if not isinstance(a, dict) else a for a in best["aux"])
-        jumps.append(float(np.linalg.norm(qf[0, :3] - base_q0[:3])) if soft else 0.0)
-        # keep this window up to the next window's start (or to its end for the last one)
-        stop = plan.starts[wi + 1] if wi + 1 < len(plan.starts) and not cancelled else start + plan.frames
-        keep = stop - start
-        qpos_frames[start: stop + 1] = qf[: keep + 1]
-        state_q[start: stop + 1] = qf[: keep + 1]
-        state_v[start: stop + 1] = vf[: keep + 1]
-        # per-step states (state before each step) for kinetics
-        step_q.append(q_before[: keep * n])
-        step_v.append(v_before[: keep * n])
-        step_u.append(u[: keep * n])
-        if progress is not None:
-            progress(Progress(wi, len(plan.starts), counters["basin"], counters["iter"], ev.evaluations,
-                              best["f"], best["f"], qpos_frames.copy(), time.time() - t0))
-        if cancelled:
+        stitch = Stitcher.resumed(plan, resume)
+    cancelled = nonfinite = False
+    for wi in range(first, len(plan.starts)):
+        x_best, cancelled, nonfinite = _solve_window(obj, setup, settings, plan, wi, stitch, guess,
+                                                     prev if settings.warm_start else None, progress, cancel, t0)
+        prev = (plan.starts[wi], x_best)
+        if cancelled or nonfinite:
             break
         if on_window is not None:
-            on_window(Checkpoint(fingerprint, wi + 1, qpos_frames.copy(), state_q.copy(), state_v.copy(),
-                                 np.concatenate(step_q), np.concatenate(step_v), np.concatenate(step_u),
-                                 np.asarray(history), np.asarray(jumps), prev[1].copy()))
-    return {
-        "plan": plan, "options": obj.options, "model": obj.model,
-        "qpos_frames": qpos_frames,
-        "qpos_steps": np.concatenate(step_q) if step_q else np.zeros((0, 71)),
-        "qvel_steps": np.concatenate(step_v) if step_v else np.zeros((0, 54)),
-        "targets_steps": np.concatenate(step_u) if step_u else np.zeros((0, 16, 3)),
-        "loss_history": np.asarray(history), "cancelled": cancelled, "nonfinite": nonfinite,
-        "join_jumps_m": np.asarray(jumps),
-        "frames_done": stop + 1 if step_q else 0,
-        "guarded_windows": sorted(guarded),
-    }
+            on_window(stitch.checkpoint(fingerprint, wi + 1, x_best))
+    return stitch.result(obj.options, obj.model, cancelled, nonfinite)
+
+
+def _solve_window(obj: WindowObjective, setup, settings: Settings, plan: WindowPlan, wi: int, stitch: Stitcher,
+                  guess: np.ndarray, prev: tuple[int, np.ndarray] | None, progress, cancel,
+                  t0: float) -> tuple[np.ndarray, bool, bool]:
+    """Basin-hop window wi (its start from the first guess and, warm-started, prev = (previous
+    window's start, its best x)), then keep its frames up to the next window's start in stitch.
+    Returns (its best point, cancelled, nonfinite); a non-finite window keeps nothing."""
+    start = plan.starts[wi]
+    rng = np.random.default_rng([settings.seed, wi])
+    soft = wi > 0 and settings.join == "soft"
+    free = wi == 0 or soft
+    if wi > 0:
+        base_q0, base_v0 = stitch.state_at(start)
+    else:
+        base_q0, base_v0 = setup.kin_qpos_frames[0], setup.kin_qvel_frames[0]
+    args = _window_args(setup, plan, start, base_q0, base_v0, free, 1.0 if soft else 0.0)
+    counters = {"basin": 0, "iter": 0}
+
+    def on_best(ev):
+        if progress is not None:
+            progress(Progress(wi, len(plan.starts), counters["basin"], counters["iter"], ev.evaluations,
+                              ev.best_f, ev.best_f, stitch.preview([(start, ev.best_frames)]), time.time() - t0))
+
+    def on_step(basin_index, steps_taken):
+        counters["basin"], counters["iter"] = basin_index, steps_taken
+        stitch.history.append(ev.best_f)
+
+    def perturb(x, rng):
+        x = x.copy()
+        x[: obj.n_knot] += smooth_noise(rng, plan.frames + 1, 48, settings.basin_stepsize_rad,
+                                        settings.basin_smooth_frames).reshape(-1)
+        if free:
+            x[obj.n_knot:] += rng.normal(0, 0.1 * settings.basin_stepsize_rad, 108)
+        return x
+
+    mask = None
+    if not free:
+        mask = np.ones(obj.n_vars)
+        mask[obj.n_knot:] = 0.0
+    ev = basin.Evaluator(lambda x: _single(obj, x, args), lambda X: obj.value_and_grad_rows(X, args),
+                         basin.batch_rows(settings), cancel, on_best, mask)
+    x0 = window_start_point(obj.n_vars, plan, start, guess, prev)
+    kin_root = args[3][:, :3]
+    cancelled = False
+    try:
+        basin.basin_hopping(ev, x0, settings, rng, perturb, on_step)
+        for extra in range(settings.guard_rounds if settings.guard_root_m > 0 else 0):
+            if ev.best_frames is None or window_root_error_m(ev.best_frames, kin_root) <= settings.guard_root_m:
+                break
+            stitch.guarded.add(wi)
+            # a fresh start from the best point (new curvature pairs, new perturbations): the
+            # window's search had stalled on a contact kink or in a basin that drifts
+            basin.basin_hopping(ev, ev.best_x, settings, np.random.default_rng([settings.seed, wi, extra + 1]),
+                                perturb, on_step)
+    except Cancelled:
+        cancelled = True
+    best_f, best_aux = ev.best_f, ev.best_aux
+    if best_aux is None:
+        # a batched search keeps no rollouts: simulate its best point (or, cancelled before the
+        # first evaluation, the start point)
+        if ev.best_x is None:
+            # loss + gradient, not the forward alone: that one may never have been compiled, and
+            # compiling it made a cancel between windows take 16 s in the studio
+            best_f, _, best_aux = obj.value_and_grad(x0, args)
+        else:
+            best_aux = obj.value_and_grad(ev.best_x, args)[2]
+    x_best = np.asarray(ev.best_x if ev.best_x is not None else x0)
+    if not np.isfinite(best_f):
+        # every point of this window simulated to NaN/inf: keep the finished windows (the rest of
+        # the clip stays kinematic, as after a cancel) and say so, rather than go on from NaN
+        return x_best, cancelled, True
+    # keep this window up to the next window's start (or to its end for the last one)
+    stop = plan.starts[wi + 1] if wi + 1 < len(plan.starts) and not cancelled else start + plan.frames
+    stitch.keep(start, stop, best_aux, joined=soft)
+    if progress is not None:
+        progress(Progress(wi, len(plan.starts), counters["basin"], counters["iter"], ev.evaluations,
+                          best_f, best_f, stitch.qpos_frames.copy(), time.time() - t0))
+    return x_best, cancelled, False
 
 
 def window_root_error_m(qpos_frames: np.ndarray, kin_root_m: np.ndarray) -> float:

@@ -22,6 +22,7 @@ from .errors import Cancelled
 from .optimize import (
     JOIN_POSE_WEIGHT,
     JOIN_VEL_WEIGHT,
+    OptimizeResult,
     Progress,
     Settings,
     WindowPlan,
@@ -29,6 +30,7 @@ from .optimize import (
     cached_objective,
     plan_windows,
 )
+from .stitch import Stitcher
 
 
 class JointObjective:
@@ -96,8 +98,15 @@ def joint_objective(obj, plan: WindowPlan) -> JointObjective:
 
 
 def optimize_parallel(setup, settings: Settings, progress: Callable[[Progress], None] | None = None,
-                      cancel: Callable[[], bool] | None = None):
-    """Same contract and return value as optimize.optimize."""
+                      cancel: Callable[[], bool] | None = None) -> OptimizeResult:
+    """All windows searched together (JointObjective), then replayed forward one after the other
+    (module doc) and stitched as optimize.optimize stitches them; returns the same OptimizeResult.
+
+    Unlike optimize.optimize there is no `objective`, `resume` or `on_window`: the windows finish
+    together, so there is no last finished window to checkpoint or resume from. Progress reports
+    the whole clip as one window (Progress.window 0 of 1); a cancel keeps the best point so far and
+    still replays every window (frames_done is always T); nonfinite is never set and the fall
+    guard does not run (guarded_windows is empty)."""
     T = setup.kin_qpos_frames.shape[0]
     plan = plan_windows(T, setup.fps, settings)
     obj = cached_objective(setup, settings, plan)
@@ -108,23 +117,17 @@ def optimize_parallel(setup, settings: Settings, progress: Callable[[Progress], 
     n = obj.n_vars
     rng = np.random.default_rng(settings.seed)
     t0 = time.time()
-    hist: list[float] = []
+    stitch = Stitcher(plan, setup.kin_qpos_frames)
     counters = {"basin": 0, "iter": 0}
-
-    def stitched(frames):
-        cur = setup.kin_qpos_frames.copy()
-        for k, s in enumerate(plan.starts):
-            cur[s: s + plan.frames + 1] = frames[k]
-        return cur
 
     def on_best(ev):
         if progress is not None:
             progress(Progress(0, 1, counters["basin"], counters["iter"], ev.evaluations, ev.best_f, ev.best_f,
-                              stitched(ev.best_frames), time.time() - t0))
+                              stitch.preview(zip(plan.starts, ev.best_frames)), time.time() - t0))
 
     def on_step(basin_index, steps_taken):
         counters["basin"], counters["iter"] = basin_index, steps_taken
-        hist.append(ev.best_f)
+        stitch.history.append(ev.best_f)
 
     def perturb(x, rng):
         x = x.copy()
@@ -145,35 +148,17 @@ def optimize_parallel(setup, settings: Settings, progress: Callable[[Progress], 
         basin.basin_hopping(ev, np.zeros(W * n), settings, rng, perturb, on_step)
     except Cancelled:
         cancelled = True
-    best = {"f": ev.best_f, "x": ev.best_x if ev.best_x is not None else np.zeros(W * n)}
+    best_f = ev.best_f
+    X = (ev.best_x if ev.best_x is not None else np.zeros(W * n)).reshape(W, n)
 
     # replay: soft joins keep each window's optimised start; continuous joins start window k from
     # window k-1's simulated state at the join
     soft = settings.join == "soft"
-    X = best["x"].reshape(W, n)
-    jumps: list[float] = []
-    nstep = plan.steps_per_frame
-    qpos_frames = setup.kin_qpos_frames.copy()
-    step_q, step_v, step_u = [], [], []
-    q0, v0 = None, None
     for k, s in enumerate(plan.starts):
-        args = per[k] if (k == 0 or soft) else _window_args(setup, plan, s, q0, v0, False)
+        args = per[k] if (k == 0 or soft) else _window_args(setup, plan, s, *stitch.state_at(s), False)
         _, aux = obj.value(X[k], args)
-        qf, vf, _, u, qb, vb = (np.asarray(a) if not isinstance(a, dict) else a for a in aux)
-        jumps.append(float(np.linalg.norm(qf[0, :3] - q0[:3])) if (k and soft) else 0.0)
-        stop = plan.starts[k + 1] if k + 1 < W else s + plan.frames
-        keep = stop - s
-        qpos_frames[s: stop + 1] = qf[: keep + 1]
-        step_q.append(qb[: keep * nstep])
-        step_v.append(vb[: keep * nstep])
-        step_u.append(u[: keep * nstep])
-        q0, v0 = qf[keep], vf[keep]
+        stitch.keep(s, plan.starts[k + 1] if k + 1 < W else s + plan.frames, aux, joined=k > 0 and soft)
     if progress is not None:
-        progress(Progress(0, 1, counters["basin"], counters["iter"], ev.evaluations, best["f"], best["f"],
-                          qpos_frames.copy(), time.time() - t0))
-    return {
-        "plan": plan, "options": obj.options, "model": obj.model, "qpos_frames": qpos_frames,
-        "qpos_steps": np.concatenate(step_q), "qvel_steps": np.concatenate(step_v),
-        "targets_steps": np.concatenate(step_u), "loss_history": np.asarray(hist), "cancelled": cancelled,
-        "frames_done": T, "join_jumps_m": np.asarray(jumps),
-    }
+        progress(Progress(0, 1, counters["basin"], counters["iter"], ev.evaluations, best_f, best_f,
+                          stitch.qpos_frames.copy(), time.time() - t0))
+    return stitch.result(obj.options, obj.model, cancelled)

@@ -252,32 +252,31 @@ def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_
         out = optimize(run_setup, settings, progress, cancel, objective, resume=ckpt, on_window=on_window)
     else:
         raise InputError(None, f"unknown optimisation mode {settings.mode!r}.", "use auto, sequential or parallel.", "mode")
-    qpos_frames = out["qpos_frames"]
+    qpos_frames = out.qpos_frames
     stopped = ""
-    if out.get("nonfinite"):
-        if out["frames_done"] == 0:
+    if out.nonfinite:
+        if out.frames_done == 0:
             raise NumericalError("every simulation of the first window was non-finite; try a smaller sim step "
                                  "or check the estimates")
-        stopped = (f"stopped at frame {out['frames_done'] - 1}: every simulation of the next window was "
+        stopped = (f"stopped at frame {out.frames_done - 1}: every simulation of the next window was "
                    "non-finite; the frames after it are the kinematic input")
     if not np.all(np.isfinite(qpos_frames)):
         raise NumericalError("the simulation produced non-finite poses in every attempt; try a smaller sim step")
     _, _, lm = body_mod.forward_kinematics(setup.body, qpos_frames[:, :3], qpos_frames[:, 3:7],
                                            qpos_frames[:, 7:].reshape(-1, 16, 4))
-    model = out["model"]
-    tau, F, cop = sim.kinetics(model, setup.scene, out["qpos_steps"], out["qvel_steps"], out["targets_steps"],
-                               out["options"])
-    plan = out["plan"]
+    model = out.model
+    tau, F, cop = sim.kinetics(model, setup.scene, out.qpos_steps, out.qvel_steps, out.targets_steps, out.options)
+    plan = out.plan
     return ReconstructionResult(
         fps=setup.fps, sim_dt_s=plan.dt_s, body=setup.body, scene=setup.scene, intrinsics=setup.intrinsics,
         image_size=setup.image_size, kin_qpos_frames=setup.kin_qpos_frames, qpos_frames=qpos_frames,
-        qpos_steps=out["qpos_steps"], qvel_steps=out["qvel_steps"], landmarks_world=lm,
+        qpos_steps=out.qpos_steps, qvel_steps=out.qvel_steps, landmarks_world=lm,
         kin_landmarks_world=setup.kin_landmarks_world, joint_torques_nm=tau, contact_force_n=F, contact_cop_m=cop,
-        contact_groups=sim.contact_groups(model, setup.scene), loss_history=out["loss_history"],
-        bad_frames=setup.bad_frames, pd_targets_steps=np.asarray(out["targets_steps"]),
-        settings={**dataclasses.asdict(settings), "cancelled": out["cancelled"], "frames_done": out["frames_done"],
+        contact_groups=sim.contact_groups(model, setup.scene), loss_history=out.loss_history,
+        bad_frames=setup.bad_frames, pd_targets_steps=np.asarray(out.targets_steps),
+        settings={**dataclasses.asdict(settings), "cancelled": out.cancelled, "frames_done": out.frames_done,
                   "stopped": stopped,
                   # soft joins: how far (mm) each window's start moved off its predecessor's state
-                  "join_jumps_mm": [round(1e3 * float(j), 1) for j in out.get("join_jumps_m", [])],
+                  "join_jumps_mm": [round(1e3 * float(j), 1) for j in out.join_jumps_m],
                   "steps_per_frame": plan.steps_per_frame, "window_frames": plan.frames,
                   "window_starts": plan.starts})
