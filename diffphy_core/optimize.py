@@ -28,6 +28,7 @@ from . import basin, quat, skeleton
 from .errors import Cancelled
 from .losses import LossWeights
 from .stitch import Checkpoint, OptimizeResult, Stitcher
+from .window_inputs import N_INIT, DecisionLayout, ModelConstants, WindowArgs
 
 
 @dataclasses.dataclass
@@ -170,6 +171,7 @@ def window_start_point(n_vars: int, plan: WindowPlan, start: int, guess: np.ndar
     """A window's first point: its knots from the first guess (T, 16, 3), those it shares with the
     previous window (prev = (its start, its best x)) from that solution; initial-state offsets 0."""
     F = plan.frames
+    layout = DecisionLayout(F)
     x0 = np.zeros(n_vars)
     knots = guess[start: start + F + 1].copy()
     if prev is not None:
@@ -177,8 +179,8 @@ def window_start_point(n_vars: int, plan: WindowPlan, start: int, guess: np.ndar
         shift = start - p_start
         shared = F + 1 - shift
         if 0 < shared:
-            knots[:shared] = p_x[: (F + 1) * 48].reshape(F + 1, 16, 3)[shift:]
-    x0[: (F + 1) * 48] = knots.reshape(-1)
+            knots[:shared] = layout.knots(p_x)[shift:]
+    x0[layout.knot_slice] = knots.reshape(-1)
     return x0
 
 
@@ -222,7 +224,10 @@ class WindowKernel:
     What depends on the person and the camera (the MJX model's numbers: capsule sizes, masses,
     inertias; bone and landmark offsets; camera pose and intrinsics) is an argument, `consts`, not
     a constant baked into the program: a new clip reuses the compiled code in memory, and its
-    program text, hence its persistent-cache key, is the same as the last clip's."""
+    program text, hence its persistent-cache key, is the same as the last clip's.
+
+    loss_fn(x (n_vars,), args: WindowArgs, consts: ModelConstants) -> (loss, aux); x is laid out
+    as `layout` (window_inputs.DecisionLayout) says."""
 
     def __init__(self, model, options, settings: Settings, plan: WindowPlan):
         import jax
@@ -236,16 +241,16 @@ class WindowKernel:
         self.rollout = sim.MjxRollout(model, options)
         self.treedef = jax.tree_util.tree_structure(self.rollout.mx)
         F, n = plan.frames, plan.steps_per_frame
-        self.n_knot = (F + 1) * 48
-        self.n_vars = self.n_knot + 108
+        self.layout = layout = DecisionLayout(F)
+        self.n_knot, self.n_vars = layout.n_knot, layout.n_vars
         limits = jnp.asarray(skeleton.joint_limits_array())
         w = settings.weights()
 
-        def window_loss(x, base_q0, base_v0, free_init, kin_q, kp2d, conf, mask, join_weight, consts):
-            mx, offsets, landmark_offsets, cfw, K, foot_body, foot_fromto, foot_radius = consts
-            xk = x[: self.n_knot].reshape(F + 1, 16, 3)
-            xi = x[self.n_knot:] * free_init
-            dq, dv = xi[:54], xi[54:]
+        def window_loss(x, args: WindowArgs, consts: ModelConstants):
+            base_q0, base_v0, kin_q, mask = args.base_q0, args.base_v0, args.kin_q, args.mask
+            foot_body, foot_fromto, foot_radius = consts.foot_body, consts.foot_fromto_m, consts.foot_radius_m
+            xk = layout.knots(x)
+            dq, dv = layout.initial_offsets(x, args.free_init)
             q0 = jnp.concatenate([
                 base_q0[:3] + dq[:3],
                 quat.mul(base_q0[3:7], quat.exp(dq[3:6])),
@@ -253,18 +258,19 @@ class WindowKernel:
             v0 = base_v0 + dv
             knots = quat.log(kin_q[:, 7:].reshape(F + 1, 16, 4)) + xk
             u = sim.interpolate_knots(knots, n)
-            qp, qv = self.rollout.rollout(q0, v0, u, mx)
+            qp, qv = self.rollout.rollout(q0, v0, u, consts.mx)
             qf = jnp.concatenate([q0[None], qp[n - 1:: n]], 0)
             vf = jnp.concatenate([v0[None], qv[n - 1:: n]], 0)
             jq = qf[:, 7:].reshape(F + 1, 16, 4)
-            shape = _Offsets(offsets, landmark_offsets)
+            shape = _Offsets(consts.offsets_m, consts.landmark_offsets_m)
             bpos, bquat, lm = body_mod.forward_kinematics(shape, qf[:, :3], qf[:, 3:7], jq)
             rot_sim = jnp.concatenate([qf[:, 3:7][:, None], jq], 1)
             rot_kin = jnp.concatenate([kin_q[:, 3:7][:, None], kin_q[:, 7:].reshape(F + 1, 16, 4)], 1)
             terms = {
                 "root": losses.root_loss(qf[:, :3], kin_q[:, :3]),
                 "joint": losses.joint_loss(rot_sim, rot_kin, mask),
-                "image": losses.image_loss(lm, kp2d, conf, mask, cfw, K),
+                "image": losses.image_loss(lm, args.keypoints_2d, args.confidence, mask, consts.camera_from_world,
+                                           consts.intrinsics),
                 "limit": losses.limit_loss(jq, limits),
             }
             if w.slide:
@@ -287,7 +293,7 @@ class WindowKernel:
             v_before = jnp.concatenate([v0[None], qv[:-1]], 0)
             # soft join: moving the initial state off the predecessor's costs (0 in the first window)
             join = JOIN_POSE_WEIGHT * jnp.sum(dq ** 2) + JOIN_VEL_WEIGHT * jnp.sum(dv ** 2)
-            return losses.total_loss(terms, w) + join_weight * join, (qf, vf, terms, u, q_before, v_before)
+            return losses.total_loss(terms, w) + args.join_weight * join, (qf, vf, terms, u, q_before, v_before)
 
         self.loss_fn = window_loss
         self.vg = jax.jit(jax.value_and_grad(window_loss, has_aux=True))
@@ -298,7 +304,7 @@ class WindowKernel:
         self.joints: dict = {}  # parallel.JointObjective per window layout
 
     def model_constants(self, model, setup):
-        """consts for a model of this structure and its setup; None if the structure differs."""
+        """The ModelConstants of a model of this structure and its setup; None if the structure differs."""
         import jax
         import jax.numpy as jnp
         from mujoco import mjx
@@ -314,11 +320,12 @@ class WindowKernel:
         if jax.tree_util.tree_structure(mx) != self.treedef:
             return None
         feet = self.foot_capsules(setup.body)
-        return (mx, jnp.asarray(setup.body.offsets_m), jnp.asarray(setup.body.landmark_offsets_m),
-                jnp.asarray(setup.scene.camera_from_world), jnp.asarray(setup.intrinsics),
-                jnp.asarray(np.asarray(setup.body.capsule_body)[feet]),
-                jnp.asarray(np.asarray(setup.body.capsule_fromto_m)[feet]),
-                jnp.asarray(np.asarray(setup.body.capsule_radius_m)[feet]))
+        return ModelConstants(
+            mx=mx, offsets_m=jnp.asarray(setup.body.offsets_m), landmark_offsets_m=jnp.asarray(setup.body.landmark_offsets_m),
+            camera_from_world=jnp.asarray(setup.scene.camera_from_world), intrinsics=jnp.asarray(setup.intrinsics),
+            foot_body=jnp.asarray(np.asarray(setup.body.capsule_body)[feet]),
+            foot_fromto_m=jnp.asarray(np.asarray(setup.body.capsule_fromto_m)[feet]),
+            foot_radius_m=jnp.asarray(np.asarray(setup.body.capsule_radius_m)[feet]))
 
     @staticmethod
     def foot_capsules(shape) -> np.ndarray:
@@ -374,7 +381,8 @@ class WindowObjective:
         self.options = options or sim_options(settings, plan)
         self.model = sim.build_model(setup.body, setup.scene, self.options)
         self.kernel, self.consts = window_kernel(self.model, self.options, setup, settings, plan)
-        self.n_knot, self.n_vars = self.kernel.n_knot, self.kernel.n_vars
+        self.layout = self.kernel.layout
+        self.n_knot, self.n_vars = self.layout.n_knot, self.layout.n_vars
 
     def value_and_grad_rows(self, X, args):
         """Loss, gradient and per-frame states at M points of one window (vmap, args shared):
@@ -384,35 +392,36 @@ class WindowObjective:
 
         k = self.kernel
         if k.rows_vg is None:
-            def one(x, *a):
-                (f, aux), g = jax.value_and_grad(k.loss_fn, has_aux=True)(x, *a)
+            def one(x, args, consts):
+                (f, aux), g = jax.value_and_grad(k.loss_fn, has_aux=True)(x, args, consts)
                 return f, g, aux[0]
 
-            k.rows_vg = jax.jit(jax.vmap(one, in_axes=(0,) + (None,) * 9))
-        f, g, qf = k.rows_vg(X, *args, self.consts)
+            k.rows_vg = jax.jit(jax.vmap(one, in_axes=(0, None, None)))
+        f, g, qf = k.rows_vg(X, args, self.consts)
         return np.asarray(f), np.asarray(g), np.asarray(qf)
 
-    def batched_value_and_grad(self, X, batched_args):
-        """Loss and gradient of B independent problems at once (vmap): X (B, n_vars), every arg with a
-        leading B axis. Returns (f (B,), g (B, n_vars)); the aux rollouts stay on the device."""
+    def batched_value_and_grad(self, X, batched_args: WindowArgs):
+        """Loss and gradient of B independent problems at once (vmap): X (B, n_vars), every field of
+        batched_args with a leading B axis. Returns (f (B,), g (B, n_vars)); the aux rollouts stay
+        on the device."""
         import jax
 
         k = self.kernel
         if k.batched_vg is None:
-            k.batched_vg = jax.jit(jax.vmap(jax.value_and_grad(lambda *a: k.loss_fn(*a)[0]),
-                                            in_axes=(0,) * 9 + (None,)))
-        return k.batched_vg(X, *batched_args, self.consts)
+            k.batched_vg = jax.jit(jax.vmap(jax.value_and_grad(lambda x, a, c: k.loss_fn(x, a, c)[0]),
+                                            in_axes=(0, 0, None)))
+        return k.batched_vg(X, batched_args, self.consts)
 
     def simulate(self, qpos0, qvel0, targets):
         """This setup's PD rollout (sim.MjxRollout.rollout), jitted: (S, 71), (S, 54) after each step."""
-        return self.kernel.simulate(qpos0, qvel0, targets, self.consts[0])
+        return self.kernel.simulate(qpos0, qvel0, targets, self.consts.mx)
 
-    def value_and_grad(self, x, args):
-        (f, aux), g = self.kernel.vg(x, *args, self.consts)
+    def value_and_grad(self, x, args: WindowArgs):
+        (f, aux), g = self.kernel.vg(x, args, self.consts)
         return float(f), np.asarray(g), aux
 
-    def value(self, x, args):
-        f, aux = self.kernel.fwd(x, *args, self.consts)
+    def value(self, x, args: WindowArgs):
+        f, aux = self.kernel.fwd(x, args, self.consts)
         return float(f), aux
 
 
@@ -442,14 +451,17 @@ def _single(obj: WindowObjective, x, args):
     return f, g, aux[0], aux
 
 
-def _window_args(setup, plan: WindowPlan, start: int, base_q0, base_v0, free_init: bool, join_weight: float = 0.0):
+def _window_args(setup, plan: WindowPlan, start: int, base_q0, base_v0, free_init: bool,
+                 join_weight: float = 0.0) -> WindowArgs:
     """The loss's per-window arguments: initial state (base + offsets where free_init), the
     window's kinematic poses, 2D keypoints, confidences, good-frame mask, and the weight of the
     join penalty on the initial-state offsets (1 for a soft join, else 0)."""
     sl = slice(start, start + plan.frames + 1)
     mask = (~setup.bad_frames[sl]).astype(np.float64)
-    return (np.asarray(base_q0), np.asarray(base_v0), np.float64(1.0 if free_init else 0.0),
-            setup.kin_qpos_frames[sl], setup.keypoints_2d[sl], setup.confidence[sl], mask, np.float64(join_weight))
+    return WindowArgs(base_q0=np.asarray(base_q0), base_v0=np.asarray(base_v0),
+                      free_init=np.float64(1.0 if free_init else 0.0), kin_q=setup.kin_qpos_frames[sl],
+                      keypoints_2d=setup.keypoints_2d[sl], confidence=setup.confidence[sl], mask=mask,
+                      join_weight=np.float64(join_weight))
 
 
 def run_fingerprint(setup, settings: Settings, plan: WindowPlan) -> str:
@@ -541,22 +553,24 @@ def _solve_window(obj: WindowObjective, setup, settings: Settings, plan: WindowP
         counters["basin"], counters["iter"] = basin_index, steps_taken
         stitch.history.append(ev.best_f)
 
+    layout = obj.layout
+
     def perturb(x, rng):
         x = x.copy()
-        x[: obj.n_knot] += smooth_noise(rng, plan.frames + 1, 48, settings.basin_stepsize_rad,
-                                        settings.basin_smooth_frames).reshape(-1)
+        x[layout.knot_slice] += smooth_noise(rng, plan.frames + 1, 48, settings.basin_stepsize_rad,
+                                             settings.basin_smooth_frames).reshape(-1)
         if free:
-            x[obj.n_knot:] += rng.normal(0, 0.1 * settings.basin_stepsize_rad, 108)
+            x[layout.init_slice] += rng.normal(0, 0.1 * settings.basin_stepsize_rad, N_INIT)
         return x
 
     mask = None
     if not free:
         mask = np.ones(obj.n_vars)
-        mask[obj.n_knot:] = 0.0
+        mask[layout.init_slice] = 0.0
     ev = basin.Evaluator(lambda x: _single(obj, x, args), lambda X: obj.value_and_grad_rows(X, args),
                          basin.batch_rows(settings), cancel, on_best, mask)
     x0 = window_start_point(obj.n_vars, plan, start, guess, prev)
-    kin_root = args[3][:, :3]
+    kin_root = args.kin_q[:, :3]
     cancelled = False
     try:
         basin.basin_hopping(ev, x0, settings, rng, perturb, on_step)

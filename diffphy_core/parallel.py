@@ -31,6 +31,7 @@ from .optimize import (
     plan_windows,
 )
 from .stitch import Stitcher
+from .window_inputs import WindowArgs
 
 
 class JointObjective:
@@ -45,9 +46,8 @@ class JointObjective:
         offs = np.array([plan.starts[k + 1] - plan.starts[k] for k in range(W - 1)], int)
         loss_fn = obj.kernel.loss_fn
 
-        def joint(X, base_q0, base_v0, free, kin_q, kp2d, conf, mask, join_weight, consts):
-            f, aux = jax.vmap(loss_fn, in_axes=(0,) * 9 + (None,))(X, base_q0, base_v0, free, kin_q, kp2d, conf,
-                                                                   mask, join_weight, consts)
+        def joint(X, bargs, consts):
+            f, aux = jax.vmap(loss_fn, in_axes=(0, 0, None))(X, bargs, consts)
             qf, vf = aux[0], aux[1]
             total = jnp.sum(f)
             if W > 1:
@@ -67,8 +67,8 @@ class JointObjective:
         self._rows_vg = None
 
     def __call__(self, X, bargs, consts):
-        """X (W, n), bargs: the windows' stacked arguments, consts: the setup's (WindowObjective)."""
-        (f, aux), g = self._vg(X, *bargs, consts)
+        """X (W, n), bargs: the windows' stacked WindowArgs, consts: the setup's (WindowObjective)."""
+        (f, aux), g = self._vg(X, bargs, consts)
         return float(f), np.asarray(g), aux
 
     def rows(self, X, bargs, consts):
@@ -77,12 +77,12 @@ class JointObjective:
         import jax
 
         if self._rows_vg is None:
-            def one(x, *a):
-                (f, aux), g = jax.value_and_grad(self._joint, has_aux=True)(x, *a)
+            def one(x, bargs, consts):
+                (f, aux), g = jax.value_and_grad(self._joint, has_aux=True)(x, bargs, consts)
                 return f, g, aux[1]
 
-            self._rows_vg = jax.jit(jax.vmap(one, in_axes=(0,) + (None,) * 9))
-        f, g, qf = self._rows_vg(X, *bargs, consts)
+            self._rows_vg = jax.jit(jax.vmap(one, in_axes=(0, None, None)))
+        f, g, qf = self._rows_vg(X, bargs, consts)
         return np.asarray(f), np.asarray(g), np.asarray(qf)
 
 
@@ -113,7 +113,7 @@ def optimize_parallel(setup, settings: Settings, progress: Callable[[Progress], 
     W = len(plan.starts)
     joint = joint_objective(obj, plan)
     per = [_window_args(setup, plan, s, setup.kin_qpos_frames[s], setup.kin_qvel_frames[s], True) for s in plan.starts]
-    bargs = tuple(np.stack([a[i] for a in per]) for i in range(len(per[0])))
+    bargs = WindowArgs.stack(per)
     n = obj.n_vars
     rng = np.random.default_rng(settings.seed)
     t0 = time.time()
@@ -131,7 +131,7 @@ def optimize_parallel(setup, settings: Settings, progress: Callable[[Progress], 
 
     def perturb(x, rng):
         x = x.copy()
-        x.reshape(W, n)[:, : obj.n_knot] += rng.normal(0, settings.basin_stepsize_rad, (W, obj.n_knot))
+        x.reshape(W, n)[:, obj.layout.knot_slice] += rng.normal(0, settings.basin_stepsize_rad, (W, obj.n_knot))
         return x
 
     def single(x):

@@ -187,7 +187,7 @@ class _NaNAfterFirstWindow:
         return getattr(self._obj, name)
 
     def _poison(self, args):
-        return float(args[2]) == 0.0  # free_init is 1 only in the first window
+        return float(args.free_init) == 0.0  # free_init is 1 only in the first window
 
     def value_and_grad(self, x, args):
         f, g, aux = self._obj.value_and_grad(x, args)
@@ -276,7 +276,7 @@ def test_a_new_body_reuses_the_compiled_kernel_and_scores_as_if_compiled_for_it(
     assert shared.kernel is tiny_objective.kernel
     args = optimize._window_args(other, plan, 0, other.kin_qpos_frames[0], other.kin_qvel_frames[0], True)
     x = np.random.default_rng(3).normal(0, 0.02, shared.n_vars)
-    lowered = [shared.kernel.vg.lower(x, *args, o.consts).as_text() for o in (tiny_objective, shared)]
+    lowered = [shared.kernel.vg.lower(x, args, o.consts).as_text() for o in (tiny_objective, shared)]
     assert lowered[0] == lowered[1]
     f_shared, g_shared, _ = shared.value_and_grad(x, args)
     f_first, _, _ = tiny_objective.value_and_grad(x, args)

@@ -117,7 +117,7 @@ def run_speed(window_steps: int = 960, sim_dt_s: float = 0.001, batches=(1, 8, 6
     d = mujoco.MjData(m)
 
     def c_roll():
-        d.qpos[:], d.qvel[:] = args[0], args[1]
+        d.qpos[:], d.qvel[:] = args.base_q0, args.base_v0
         for u in targets:
             d.qfrc_applied[6:] = sim.pd_torque(d.qpos[7:].reshape(16, 4), u, settings.kp)
             mujoco.mj_step(m, d)
@@ -129,7 +129,7 @@ def run_speed(window_steps: int = 960, sim_dt_s: float = 0.001, batches=(1, 8, 6
     out["mujoco_c_forward_s"] = _median_time(c_roll, repeats)
     log(f"MuJoCo C forward       {out['mujoco_c_forward_s']:.3f} s")
 
-    q0, v0, u = jnp.asarray(args[0]), jnp.asarray(args[1]), jnp.asarray(targets)
+    q0, v0, u = jnp.asarray(args.base_q0), jnp.asarray(args.base_v0), jnp.asarray(targets)
     runs = [("", obj)] + ([("baseline", base)] if base is not None else [])
     rolls, qpos = {}, {}
     for tag, o in runs:
@@ -189,7 +189,7 @@ def _batched(obj, args, out, batches, repeats, max_batch_s, log) -> dict:
     rng = np.random.default_rng(0)
     for B in batches:
         X = jnp.asarray(0.01 * rng.normal(size=(B, obj.n_vars)))
-        bargs = tuple(jnp.broadcast_to(jnp.asarray(a), (B,) + np.shape(a)) for a in args)
+        bargs = jax.tree_util.tree_map(lambda a, B=B: jnp.broadcast_to(jnp.asarray(a), (B,) + np.shape(a)), args)
         try:
             t = time.perf_counter()
             jax.block_until_ready(obj.batched_value_and_grad(X, bargs))
@@ -224,7 +224,7 @@ def step_size_accuracy(setup, plan, args, options, dts_s, log=print) -> dict:
     fps = 1.0 / (plan.dt_s * plan.steps_per_frame)
     F = plan.frames
     knots = quat.log(np.asarray(setup.kin_qpos_frames[: F + 1, 7:]).reshape(F + 1, 16, 4))
-    q0, v0 = jnp.asarray(args[0]), jnp.asarray(args[1])
+    q0, v0 = jnp.asarray(args.base_q0), jnp.asarray(args.base_v0)
 
     def frames_at(n):
         opts = dataclasses.replace(options, dt_s=1.0 / (fps * n))
