@@ -44,7 +44,7 @@ def surface_points(shape: body.BodyShape, qpos, samples_per_capsule: int = 16):
     """
     q = _check_qpos(qpos)
     T = q.shape[0]
-    body_pos, body_quat, _ = body.forward_kinematics(shape, q[:, :3], q[:, 3:7], q[:, 7:].reshape(T, -1, 4))
+    body_pos, body_quat, _ = body.forward_kinematics(shape, *skeleton.split_qpos(q))
     ends = body.capsule_endpoints_world(shape, body_pos, body_quat)  # (T, G, 2, 3)
     s = np.linspace(0.0, 1.0, samples_per_capsule)[None, None, :, None]
     pts = ends[:, :, :1] * (1.0 - s) + ends[:, :, 1:] * s  # (T, G, S, 3)
@@ -201,8 +201,7 @@ def body_up(shape: body.BodyShape, qpos) -> np.ndarray:
     direction of travel, which the contact points determine anyway, while the sideways sway that
     the points of a straight walk cannot see averages out."""
     q = _check_qpos(qpos)
-    T = q.shape[0]
-    body_pos, _, _ = body.forward_kinematics(shape, q[:, :3], q[:, 3:7], q[:, 7:].reshape(T, -1, 4))
+    body_pos, _, _ = body.forward_kinematics(shape, *skeleton.split_qpos(q))
     trunk = body_pos[:, skeleton.BODIES.index("neck")] - body_pos[:, 0]
     trunk /= np.maximum(np.linalg.norm(trunk, axis=-1, keepdims=True), 1e-12)
     up = trunk.mean(0)

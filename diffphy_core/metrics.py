@@ -238,7 +238,7 @@ def surface_low_points(shape, qpos_frames):
     point of a capsule always is one of its two end-sphere bottoms.
     """
     q = _as3(qpos_frames)
-    body_pos, body_quat, _ = body_mod.forward_kinematics(shape, q[:, :3], q[:, 3:7], q[:, 7:].reshape(-1, 16, 4))
+    body_pos, body_quat, _ = body_mod.forward_kinematics(shape, *skeleton.split_qpos(q))
     ends = np.array(body_mod.capsule_endpoints_world(shape, body_pos, body_quat))
     ends[..., 2] -= np.asarray(shape.capsule_radius_m)[:, None]
     return ends, np.asarray(shape.capsule_body)

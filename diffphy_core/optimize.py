@@ -251,23 +251,25 @@ class WindowKernel:
             foot_body, foot_fromto, foot_radius = consts.foot_body, consts.foot_fromto_m, consts.foot_radius_m
             xk = layout.knots(x)
             dq, dv = layout.initial_offsets(x, args.free_init)
+            b_pos, b_rot, b_joints = skeleton.split_qpos(base_q0)
             q0 = jnp.concatenate([
-                base_q0[:3] + dq[:3],
-                quat.mul(base_q0[3:7], quat.exp(dq[3:6])),
-                quat.mul(base_q0[7:].reshape(16, 4), quat.exp(dq[6:].reshape(16, 3))).reshape(-1)])
+                b_pos + dq[:3],
+                quat.mul(b_rot, quat.exp(dq[3:6])),
+                quat.mul(b_joints, quat.exp(dq[6:].reshape(16, 3))).reshape(-1)])
             v0 = base_v0 + dv
-            knots = quat.log(kin_q[:, 7:].reshape(F + 1, 16, 4)) + xk
+            k_pos, k_rot, k_joints = skeleton.split_qpos(kin_q)  # (F+1, 3), (F+1, 4), (F+1, 16, 4)
+            knots = quat.log(k_joints) + xk
             u = sim.interpolate_knots(knots, n)
             qp, qv = self.rollout.rollout(q0, v0, u, consts.mx)
             qf = jnp.concatenate([q0[None], qp[n - 1:: n]], 0)
             vf = jnp.concatenate([v0[None], qv[n - 1:: n]], 0)
-            jq = qf[:, 7:].reshape(F + 1, 16, 4)
+            s_pos, s_rot, jq = skeleton.split_qpos(qf)
             shape = _Offsets(consts.offsets_m, consts.landmark_offsets_m)
-            bpos, bquat, lm = body_mod.forward_kinematics(shape, qf[:, :3], qf[:, 3:7], jq)
-            rot_sim = jnp.concatenate([qf[:, 3:7][:, None], jq], 1)
-            rot_kin = jnp.concatenate([kin_q[:, 3:7][:, None], kin_q[:, 7:].reshape(F + 1, 16, 4)], 1)
+            bpos, bquat, lm = body_mod.forward_kinematics(shape, s_pos, s_rot, jq)
+            rot_sim = jnp.concatenate([s_rot[:, None], jq], 1)
+            rot_kin = jnp.concatenate([k_rot[:, None], k_joints], 1)
             terms = {
-                "root": losses.root_loss(qf[:, :3], kin_q[:, :3]),
+                "root": losses.root_loss(s_pos, k_pos),
                 "joint": losses.joint_loss(rot_sim, rot_kin, mask),
                 "image": losses.image_loss(lm, args.keypoints_2d, args.confidence, mask, consts.camera_from_world,
                                            consts.intrinsics),
@@ -283,11 +285,10 @@ class WindowKernel:
             if w.jerk:
                 terms["jerk"] = losses.jerk_loss(lm)
             if w.landmark:
-                lm_kin = body_mod.forward_kinematics(shape, kin_q[:, :3], kin_q[:, 3:7],
-                                                     kin_q[:, 7:].reshape(F + 1, 16, 4))[2]
+                lm_kin = body_mod.forward_kinematics(shape, k_pos, k_rot, k_joints)[2]
                 terms["landmark"] = losses.landmark_loss(lm, lm_kin, mask)
             if w.root_vel:
-                v_kin = losses.kinematic_root_velocity(kin_q[:, :3], n * plan.dt_s)
+                v_kin = losses.kinematic_root_velocity(k_pos, n * plan.dt_s)
                 terms["root_vel"] = losses.root_velocity_loss(vf[:, :3], v_kin)
             q_before = jnp.concatenate([q0[None], qp[:-1]], 0)
             v_before = jnp.concatenate([v0[None], qv[:-1]], 0)

@@ -11,7 +11,7 @@ from typing import Callable
 import numpy as np
 
 from . import body as body_mod
-from . import quat, retarget
+from . import quat, retarget, skeleton
 from .errors import InputError, NumericalError
 from .estimates import KinematicEstimates
 from .optimize import Checkpoint, Progress, Settings, optimize, plan_windows, run_fingerprint
@@ -138,7 +138,7 @@ def prepare(est: KinematicEstimates, scene: Scene | None = None, body: body_mod.
     qpos, outliers = clean_kinematics(qpos)
     if not np.all(np.isfinite(qpos)):
         raise NumericalError("retargeting produced non-finite poses; check the 3D joints of the estimates")
-    _, _, lm_w = body_mod.forward_kinematics(shape, qpos[:, :3], qpos[:, 3:7], qpos[:, 7:].reshape(-1, 16, 4))
+    _, _, lm_w = body_mod.forward_kinematics(shape, *skeleton.split_qpos(qpos))
     qvel = smoothed_qvel(qpos, est.fps)
     if bad_frames is not None and np.shape(bad_frames) != (est.n_frames,):
         raise InputError(None, f"bad-frame mask has shape {np.shape(bad_frames)}, expected ({est.n_frames},).",
@@ -262,8 +262,7 @@ def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_
                    "non-finite; the frames after it are the kinematic input")
     if not np.all(np.isfinite(qpos_frames)):
         raise NumericalError("the simulation produced non-finite poses in every attempt; try a smaller sim step")
-    _, _, lm = body_mod.forward_kinematics(setup.body, qpos_frames[:, :3], qpos_frames[:, 3:7],
-                                           qpos_frames[:, 7:].reshape(-1, 16, 4))
+    _, _, lm = body_mod.forward_kinematics(setup.body, *skeleton.split_qpos(qpos_frames))
     model = out.model
     tau, F, cop = sim.kinetics(model, setup.scene, out.qpos_steps, out.qvel_steps, out.targets_steps, out.options)
     plan = out.plan

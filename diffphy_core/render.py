@@ -12,7 +12,7 @@ from typing import Iterator
 import numpy as np
 
 from . import body as body_mod
-from . import camera
+from . import camera, skeleton
 
 _SKY_TOP = np.array([200, 214, 230], np.float64)  # RGB
 _SKY_HORIZON = np.array([236, 238, 240], np.float64)
@@ -180,8 +180,7 @@ def render_frames(shape: body_mod.BodyShape, qpos: np.ndarray, world_from_camera
     bg = background(cam_from_world, intrinsics, image_size)
     colors = capsule_colors(shape)
     q = np.asarray(qpos, np.float64)
-    jq = q[:, 7:].reshape(len(q), -1, 4)
-    bp, bq, _ = body_mod.forward_kinematics(shape, q[:, :3], q[:, 3:7], jq)
+    bp, bq, _ = body_mod.forward_kinematics(shape, *skeleton.split_qpos(q))
     for t in range(len(q)):
         yield render_frame(bg, shape, bp[t], bq[t], cam_from_world, intrinsics, colors)
 

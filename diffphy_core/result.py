@@ -15,6 +15,7 @@ import numpy as np
 from .body import BodyShape
 from .errors import DiffPhyError, InputError, NumericalError
 from .scene import Scene
+from .skeleton import split_qpos
 
 NQ = 7 + 4 * 16
 
@@ -102,4 +103,4 @@ class ReconstructionResult:
             raise ValueError(f"source must be 'physics' or 'kinematics', not {source!r}")
         q = self.qpos_frames if source == "physics" else self.kin_qpos_frames
         lm = self.landmarks_world if source == "physics" else self.kin_landmarks_world
-        return q[:, :3], q[:, 3:7], q[:, 7:].reshape(-1, 16, 4), lm
+        return (*split_qpos(q), lm)

@@ -402,8 +402,7 @@ def solve_ik(shape: body.BodyShape, landmarks, weights, init_qpos=None, iteratio
 def landmark_error_m(shape: body.BodyShape, qpos: np.ndarray, landmarks, weights) -> np.ndarray:
     """(T, 22) distance (m) between the pose's landmarks and the given ones; NaN where weight 0."""
     qpos = np.asarray(qpos, np.float64)
-    T = qpos.shape[0]
-    _, _, lm = body.forward_kinematics(shape, qpos[:, :3], qpos[:, 3:7], qpos[:, 7:].reshape(T, -1, 4))
+    _, _, lm = body.forward_kinematics(shape, *skeleton.split_qpos(qpos))
     err = np.linalg.norm(lm - np.asarray(landmarks, np.float64), axis=-1)
     return np.where(np.asarray(weights) > 0, err, np.nan)
 
@@ -440,8 +439,7 @@ def _calibration_inputs(shape: body.BodyShape, qpos, landmarks, weights):
     qpos = np.asarray(qpos, np.float64)
     lm = np.asarray(landmarks, np.float64)
     w = np.where(np.isfinite(lm).all(-1), np.asarray(weights, np.float64), 0.0)
-    bpos, bquat, _ = body.forward_kinematics(shape, qpos[:, :3], qpos[:, 3:7],
-                                             qpos[:, 7:].reshape(qpos.shape[0], -1, 4))
+    bpos, bquat, _ = body.forward_kinematics(shape, *skeleton.split_qpos(qpos))
     return lm, w, bpos, bquat
 
 

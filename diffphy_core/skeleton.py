@@ -18,6 +18,16 @@ JOINTS: tuple[str, ...] = (
 )
 N_JOINTS = len(JOINTS)
 ROOT = "pelvis"
+#: qpos layout (MuJoCo's free root + ball joints, quaternions w x y z): root position [:3] m, root
+#: quaternion [3:7], joint quaternions [7:] (16 x 4); qvel: root linear [:3], root angular [3:6],
+#: joints [6:] (16 x 3)
+NQ = 7 + 4 * N_JOINTS
+
+
+def split_qpos(qpos):
+    """(..., 71) qpos -> root position (..., 3) m, root quaternion (..., 4), joint quaternions
+    (..., 16, 4). Works on numpy and jax arrays (views / slices, no copy)."""
+    return qpos[..., :3], qpos[..., 3:7], qpos[..., 7:].reshape(qpos.shape[:-1] + (N_JOINTS, 4))
 BODIES: tuple[str, ...] = (ROOT,) + JOINTS
 
 PARENT: dict[str, str | None] = {

@@ -25,6 +25,7 @@ from . import body as body_mod
 from . import camera, estimates, quat, skeleton
 from .errors import InputError
 from .estimates import KinematicEstimates
+from .skeleton import split_qpos
 
 #: bumped whenever the generator's output changes, so cached demos are regenerated
 GENERATOR_VERSION = 1
@@ -249,11 +250,6 @@ def motion_qpos(spec: MotionSpec, shape: body_mod.BodyShape, seconds: float | No
             jq[:, skeleton.JOINTS.index(f"{side}_{name}")] = quat.from_matrix(m)
     q = np.concatenate([root_pos, quat.continuous(q_root), quat.continuous(jq).reshape(T, -1)], -1)
     return q
-
-
-def split_qpos(qpos: np.ndarray):
-    """(T, 71) -> root position (T, 3), root quaternion (T, 4), joint quaternions (T, 16, 4)."""
-    return qpos[:, :3], qpos[:, 3:7], qpos[:, 7:].reshape(len(qpos), skeleton.N_JOINTS, 4)
 
 
 def demo_body(spec: MotionSpec) -> body_mod.BodyShape:
