@@ -27,6 +27,8 @@ import numpy as np
 from . import basin, quat, skeleton
 from .errors import Cancelled
 from .losses import LossWeights
+from .stitch import Checkpoint, OptimizeResult, Stitcher
+from .window_inputs import N_INIT, DecisionLayout, ModelConstants, WindowArgs
 
 
 @dataclasses.dataclass
@@ -169,6 +171,7 @@ def window_start_point(n_vars: int, plan: WindowPlan, start: int, guess: np.ndar
     """A window's first point: its knots from the first guess (T, 16, 3), those it shares with the
     previous window (prev = (its start, its best x)) from that solution; initial-state offsets 0."""
     F = plan.frames
+    layout = DecisionLayout(F)
     x0 = np.zeros(n_vars)
     knots = guess[start: start + F + 1].copy()
     if prev is not None:
@@ -176,8 +179,8 @@ def window_start_point(n_vars: int, plan: WindowPlan, start: int, guess: np.ndar
         shift = start - p_start
         shared = F + 1 - shift
         if 0 < shared:
-            knots[:shared] = p_x[: (F + 1) * 48].reshape(F + 1, 16, 3)[shift:]
-    x0[: (F + 1) * 48] = knots.reshape(-1)
+            knots[:shared] = layout.knots(p_x)[shift:]
+    x0[layout.knot_slice] = knots.reshape(-1)
     return x0
 
 
@@ -221,7 +224,10 @@ class WindowKernel:
     What depends on the person and the camera (the MJX model's numbers: capsule sizes, masses,
     inertias; bone and landmark offsets; camera pose and intrinsics) is an argument, `consts`, not
     a constant baked into the program: a new clip reuses the compiled code in memory, and its
-    program text, hence its persistent-cache key, is the same as the last clip's."""
+    program text, hence its persistent-cache key, is the same as the last clip's.
+
+    loss_fn(x (n_vars,), args: WindowArgs, consts: ModelConstants) -> (loss, aux); x is laid out
+    as `layout` (window_inputs.DecisionLayout) says."""
 
     def __init__(self, model, options, settings: Settings, plan: WindowPlan):
         import jax
@@ -235,35 +241,38 @@ class WindowKernel:
         self.rollout = sim.MjxRollout(model, options)
         self.treedef = jax.tree_util.tree_structure(self.rollout.mx)
         F, n = plan.frames, plan.steps_per_frame
-        self.n_knot = (F + 1) * 48
-        self.n_vars = self.n_knot + 108
+        self.layout = layout = DecisionLayout(F)
+        self.n_knot, self.n_vars = layout.n_knot, layout.n_vars
         limits = jnp.asarray(skeleton.joint_limits_array())
         w = settings.weights()
 
-        def window_loss(x, base_q0, base_v0, free_init, kin_q, kp2d, conf, mask, join_weight, consts):
-            mx, offsets, landmark_offsets, cfw, K, foot_body, foot_fromto, foot_radius = consts
-            xk = x[: self.n_knot].reshape(F + 1, 16, 3)
-            xi = x[self.n_knot:] * free_init
-            dq, dv = xi[:54], xi[54:]
+        def window_loss(x, args: WindowArgs, consts: ModelConstants):
+            base_q0, base_v0, kin_q, mask = args.base_q0, args.base_v0, args.kin_q, args.mask
+            foot_body, foot_fromto, foot_radius = consts.foot_body, consts.foot_fromto_m, consts.foot_radius_m
+            xk = layout.knots(x)
+            dq, dv = layout.initial_offsets(x, args.free_init)
+            b_pos, b_rot, b_joints = skeleton.split_qpos(base_q0)
             q0 = jnp.concatenate([
-                base_q0[:3] + dq[:3],
-                quat.mul(base_q0[3:7], quat.exp(dq[3:6])),
-                quat.mul(base_q0[7:].reshape(16, 4), quat.exp(dq[6:].reshape(16, 3))).reshape(-1)])
+                b_pos + dq[:3],
+                quat.mul(b_rot, quat.exp(dq[3:6])),
+                quat.mul(b_joints, quat.exp(dq[6:].reshape(16, 3))).reshape(-1)])
             v0 = base_v0 + dv
-            knots = quat.log(kin_q[:, 7:].reshape(F + 1, 16, 4)) + xk
+            k_pos, k_rot, k_joints = skeleton.split_qpos(kin_q)  # (F+1, 3), (F+1, 4), (F+1, 16, 4)
+            knots = quat.log(k_joints) + xk
             u = sim.interpolate_knots(knots, n)
-            qp, qv = self.rollout.rollout(q0, v0, u, mx)
+            qp, qv = self.rollout.rollout(q0, v0, u, consts.mx)
             qf = jnp.concatenate([q0[None], qp[n - 1:: n]], 0)
             vf = jnp.concatenate([v0[None], qv[n - 1:: n]], 0)
-            jq = qf[:, 7:].reshape(F + 1, 16, 4)
-            shape = _Offsets(offsets, landmark_offsets)
-            bpos, bquat, lm = body_mod.forward_kinematics(shape, qf[:, :3], qf[:, 3:7], jq)
-            rot_sim = jnp.concatenate([qf[:, 3:7][:, None], jq], 1)
-            rot_kin = jnp.concatenate([kin_q[:, 3:7][:, None], kin_q[:, 7:].reshape(F + 1, 16, 4)], 1)
+            s_pos, s_rot, jq = skeleton.split_qpos(qf)
+            shape = _Offsets(consts.offsets_m, consts.landmark_offsets_m)
+            bpos, bquat, lm = body_mod.forward_kinematics(shape, s_pos, s_rot, jq)
+            rot_sim = jnp.concatenate([s_rot[:, None], jq], 1)
+            rot_kin = jnp.concatenate([k_rot[:, None], k_joints], 1)
             terms = {
-                "root": losses.root_loss(qf[:, :3], kin_q[:, :3]),
+                "root": losses.root_loss(s_pos, k_pos),
                 "joint": losses.joint_loss(rot_sim, rot_kin, mask),
-                "image": losses.image_loss(lm, kp2d, conf, mask, cfw, K),
+                "image": losses.image_loss(lm, args.keypoints_2d, args.confidence, mask, consts.camera_from_world,
+                                           consts.intrinsics),
                 "limit": losses.limit_loss(jq, limits),
             }
             if w.slide:
@@ -276,17 +285,16 @@ class WindowKernel:
             if w.jerk:
                 terms["jerk"] = losses.jerk_loss(lm)
             if w.landmark:
-                lm_kin = body_mod.forward_kinematics(shape, kin_q[:, :3], kin_q[:, 3:7],
-                                                     kin_q[:, 7:].reshape(F + 1, 16, 4))[2]
+                lm_kin = body_mod.forward_kinematics(shape, k_pos, k_rot, k_joints)[2]
                 terms["landmark"] = losses.landmark_loss(lm, lm_kin, mask)
             if w.root_vel:
-                v_kin = losses.kinematic_root_velocity(kin_q[:, :3], n * plan.dt_s)
+                v_kin = losses.kinematic_root_velocity(k_pos, n * plan.dt_s)
                 terms["root_vel"] = losses.root_velocity_loss(vf[:, :3], v_kin)
             q_before = jnp.concatenate([q0[None], qp[:-1]], 0)
             v_before = jnp.concatenate([v0[None], qv[:-1]], 0)
             # soft join: moving the initial state off the predecessor's costs (0 in the first window)
             join = JOIN_POSE_WEIGHT * jnp.sum(dq ** 2) + JOIN_VEL_WEIGHT * jnp.sum(dv ** 2)
-            return losses.total_loss(terms, w) + join_weight * join, (qf, vf, terms, u, q_before, v_before)
+            return losses.total_loss(terms, w) + args.join_weight * join, (qf, vf, terms, u, q_before, v_before)
 
         self.loss_fn = window_loss
         self.vg = jax.jit(jax.value_and_grad(window_loss, has_aux=True))
@@ -297,7 +305,7 @@ class WindowKernel:
         self.joints: dict = {}  # parallel.JointObjective per window layout
 
     def model_constants(self, model, setup):
-        """consts for a model of this structure and its setup; None if the structure differs."""
+        """The ModelConstants of a model of this structure and its setup; None if the structure differs."""
         import jax
         import jax.numpy as jnp
         from mujoco import mjx
@@ -313,11 +321,12 @@ class WindowKernel:
         if jax.tree_util.tree_structure(mx) != self.treedef:
             return None
         feet = self.foot_capsules(setup.body)
-        return (mx, jnp.asarray(setup.body.offsets_m), jnp.asarray(setup.body.landmark_offsets_m),
-                jnp.asarray(setup.scene.camera_from_world), jnp.asarray(setup.intrinsics),
-                jnp.asarray(np.asarray(setup.body.capsule_body)[feet]),
-                jnp.asarray(np.asarray(setup.body.capsule_fromto_m)[feet]),
-                jnp.asarray(np.asarray(setup.body.capsule_radius_m)[feet]))
+        return ModelConstants(
+            mx=mx, offsets_m=jnp.asarray(setup.body.offsets_m), landmark_offsets_m=jnp.asarray(setup.body.landmark_offsets_m),
+            camera_from_world=jnp.asarray(setup.scene.camera_from_world), intrinsics=jnp.asarray(setup.intrinsics),
+            foot_body=jnp.asarray(np.asarray(setup.body.capsule_body)[feet]),
+            foot_fromto_m=jnp.asarray(np.asarray(setup.body.capsule_fromto_m)[feet]),
+            foot_radius_m=jnp.asarray(np.asarray(setup.body.capsule_radius_m)[feet]))
 
     @staticmethod
     def foot_capsules(shape) -> np.ndarray:
@@ -373,7 +382,8 @@ class WindowObjective:
         self.options = options or sim_options(settings, plan)
         self.model = sim.build_model(setup.body, setup.scene, self.options)
         self.kernel, self.consts = window_kernel(self.model, self.options, setup, settings, plan)
-        self.n_knot, self.n_vars = self.kernel.n_knot, self.kernel.n_vars
+        self.layout = self.kernel.layout
+        self.n_knot, self.n_vars = self.layout.n_knot, self.layout.n_vars
 
     def value_and_grad_rows(self, X, args):
         """Loss, gradient and per-frame states at M points of one window (vmap, args shared):
@@ -383,35 +393,36 @@ class WindowObjective:
 
         k = self.kernel
         if k.rows_vg is None:
-            def one(x, *a):
-                (f, aux), g = jax.value_and_grad(k.loss_fn, has_aux=True)(x, *a)
+            def one(x, args, consts):
+                (f, aux), g = jax.value_and_grad(k.loss_fn, has_aux=True)(x, args, consts)
                 return f, g, aux[0]
 
-            k.rows_vg = jax.jit(jax.vmap(one, in_axes=(0,) + (None,) * 9))
-        f, g, qf = k.rows_vg(X, *args, self.consts)
+            k.rows_vg = jax.jit(jax.vmap(one, in_axes=(0, None, None)))
+        f, g, qf = k.rows_vg(X, args, self.consts)
         return np.asarray(f), np.asarray(g), np.asarray(qf)
 
-    def batched_value_and_grad(self, X, batched_args):
-        """Loss and gradient of B independent problems at once (vmap): X (B, n_vars), every arg with a
-        leading B axis. Returns (f (B,), g (B, n_vars)); the aux rollouts stay on the device."""
+    def batched_value_and_grad(self, X, batched_args: WindowArgs):
+        """Loss and gradient of B independent problems at once (vmap): X (B, n_vars), every field of
+        batched_args with a leading B axis. Returns (f (B,), g (B, n_vars)); the aux rollouts stay
+        on the device."""
         import jax
 
         k = self.kernel
         if k.batched_vg is None:
-            k.batched_vg = jax.jit(jax.vmap(jax.value_and_grad(lambda *a: k.loss_fn(*a)[0]),
-                                            in_axes=(0,) * 9 + (None,)))
-        return k.batched_vg(X, *batched_args, self.consts)
+            k.batched_vg = jax.jit(jax.vmap(jax.value_and_grad(lambda x, a, c: k.loss_fn(x, a, c)[0]),
+                                            in_axes=(0, 0, None)))
+        return k.batched_vg(X, batched_args, self.consts)
 
     def simulate(self, qpos0, qvel0, targets):
         """This setup's PD rollout (sim.MjxRollout.rollout), jitted: (S, 71), (S, 54) after each step."""
-        return self.kernel.simulate(qpos0, qvel0, targets, self.consts[0])
+        return self.kernel.simulate(qpos0, qvel0, targets, self.consts.mx)
 
-    def value_and_grad(self, x, args):
-        (f, aux), g = self.kernel.vg(x, *args, self.consts)
+    def value_and_grad(self, x, args: WindowArgs):
+        (f, aux), g = self.kernel.vg(x, args, self.consts)
         return float(f), np.asarray(g), aux
 
-    def value(self, x, args):
-        f, aux = self.kernel.fwd(x, *args, self.consts)
+    def value(self, x, args: WindowArgs):
+        f, aux = self.kernel.fwd(x, args, self.consts)
         return float(f), aux
 
 
@@ -441,59 +452,17 @@ def _single(obj: WindowObjective, x, args):
     return f, g, aux[0], aux
 
 
-def _window_args(setup, plan: WindowPlan, start: int, base_q0, base_v0, free_init: bool, join_weight: float = 0.0):
+def _window_args(setup, plan: WindowPlan, start: int, base_q0, base_v0, free_init: bool,
+                 join_weight: float = 0.0) -> WindowArgs:
     """The loss's per-window arguments: initial state (base + offsets where free_init), the
     window's kinematic poses, 2D keypoints, confidences, good-frame mask, and the weight of the
     join penalty on the initial-state offsets (1 for a soft join, else 0)."""
     sl = slice(start, start + plan.frames + 1)
     mask = (~setup.bad_frames[sl]).astype(np.float64)
-    return (np.asarray(base_q0), np.asarray(base_v0), np.float64(1.0 if free_init else 0.0),
-            setup.kin_qpos_frames[sl], setup.keypoints_2d[sl], setup.confidence[sl], mask, np.float64(join_weight))
-
-
-@dataclasses.dataclass
-class Checkpoint:
-    """The clip's state after its last finished window: enough to go on from the next window.
-
-    fingerprint ties it to one setup, settings and window plan (`run_fingerprint`); arrays as in
-    `optimize`'s result: per-frame qpos (T, 71) / qvel (T, 54) so far and the per-step states and
-    targets of the finished windows."""
-
-    fingerprint: str
-    windows_done: int
-    qpos_frames: np.ndarray
-    state_q: np.ndarray
-    state_v: np.ndarray
-    step_q: np.ndarray
-    step_v: np.ndarray
-    step_u: np.ndarray
-    history: np.ndarray
-    join_jumps_m: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))  # per finished window
-    last_x: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))  # the last window's best point
-
-    def save(self, path) -> None:
-        """Write-then-rename, so a kill mid-write leaves the previous checkpoint intact."""
-        import io
-
-        from .atomic import write_atomic
-
-        buf = io.BytesIO()
-        np.savez(buf, **{k: np.asarray(v) for k, v in dataclasses.asdict(self).items()})
-        write_atomic(path, buf.getvalue())
-
-    @staticmethod
-    def load(path) -> "Checkpoint":
-        from .errors import InputError
-
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                d = {f.name: z[f.name] for f in dataclasses.fields(Checkpoint) if f.name in z.files or
-                     f.default_factory is dataclasses.MISSING}
-        except (OSError, ValueError, KeyError) as e:
-            raise InputError(str(path), f"not a reconstruction checkpoint ({e}).",
-                             "delete it to start the reconstruction from the beginning.") from None
-        d["fingerprint"], d["windows_done"] = str(d["fingerprint"]), int(d["windows_done"])
-        return Checkpoint(**d)
+    return WindowArgs(base_q0=np.asarray(base_q0), base_v0=np.asarray(base_v0),
+                      free_init=np.float64(1.0 if free_init else 0.0), kin_q=setup.kin_qpos_frames[sl],
+                      keypoints_2d=setup.keypoints_2d[sl], confidence=setup.confidence[sl], mask=mask,
+                      join_weight=np.float64(join_weight))
 
 
 def run_fingerprint(setup, settings: Settings, plan: WindowPlan) -> str:
@@ -514,10 +483,11 @@ def run_fingerprint(setup, settings: Settings, plan: WindowPlan) -> str:
 
 def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | None = None,
              cancel: Callable[[], bool] | None = None, objective: WindowObjective | None = None,
-             resume: Checkpoint | None = None, on_window: Callable[[Checkpoint], None] | None = None):
-    """Run windowed Basin-BFGS. Returns dict with per-step qpos/qvel/targets, per-frame qpos,
-    loss history and whether it was cancelled. Cancel keeps the best result so far (the rest of
-    the clip is then simulated with the kinematic targets).
+             resume: Checkpoint | None = None, on_window: Callable[[Checkpoint], None] | None = None) -> OptimizeResult:
+    """Run windowed Basin-BFGS, one window after the other (`_solve_window`). Returns the stitched
+    per-step qpos/qvel/targets, per-frame qpos, loss history and whether it was cancelled
+    (stitch.OptimizeResult). Cancel keeps the best result so far (the rest of the clip is then
+    simulated with the kinematic targets).
 
     on_window receives a Checkpoint after each finished window; `resume` (one such checkpoint of
     the same run) skips the windows it holds. Each window draws its basin-hopping perturbations
@@ -535,17 +505,8 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
     guess = first_guess_knots(setup, settings, obj.model)
     prev: tuple[int, np.ndarray] | None = None
     fingerprint = run_fingerprint(setup, settings, plan) if (resume is not None or on_window is not None) else ""
-    n = plan.steps_per_frame
     t0 = time.time()
-    qpos_frames = setup.kin_qpos_frames.copy()
-    state_q = np.zeros((T, 71))
-    state_v = np.zeros((T, 54))
-    step_q, step_v, step_u = [], [], []
-    history: list[float] = []
-    jumps: list[float] = []  # root distance (m) of each window's start from its predecessor's state there
-    guarded: set[int] = set()  # windows the fall guard searched again
-    cancelled = nonfinite = False
-    base_q0, base_v0 = setup.kin_qpos_frames[0], setup.kin_qvel_frames[0]
+    stitch = Stitcher(plan, setup.kin_qpos_frames)
     first = 0
     if resume is not None:
         if resume.fingerprint != fingerprint:
@@ -554,111 +515,98 @@ def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | N
         first = resume.windows_done
         if first and settings.warm_start and resume.last_x.size:
             prev = (plan.starts[first - 1], resume.last_x)
-        qpos_frames, state_q, state_v = resume.qpos_frames.copy(), resume.state_q.copy(), resume.state_v.copy()
-        step_q, step_v, step_u = [resume.step_q], [resume.step_v], [resume.step_u]
-        history = list(resume.history)
-        jumps = list(resume.join_jumps_m)
-    stop = plan.starts[first - 1] + plan.frames if first else 0
-
-    for wi, start in enumerate(plan.starts):
-        if wi < first:
-            continue
-        rng = np.random.default_rng([settings.seed, wi])
-        soft = wi > 0 and settings.join == "soft"
-        free = wi == 0 or soft
-        if wi > 0:
-            base_q0, base_v0 = state_q[start], state_v[start]
-        args = _window_args(setup, plan, start, base_q0, base_v0, free, 1.0 if soft else 0.0)
-        counters = {"basin": 0, "iter": 0}
-
-        def on_best(ev):
-            if progress is not None:
-                cur = qpos_frames.copy()
-                cur[start: start + plan.frames + 1] = ev.best_frames
-                progress(Progress(wi, len(plan.starts), counters["basin"], counters["iter"], ev.evaluations,
-                                  ev.best_f, ev.best_f, cur, time.time() - t0))
-
-        def on_step(basin_index, steps_taken):
-            counters["basin"], counters["iter"] = basin_index, steps_taken
-            history.append(ev.best_f)
-
-        def perturb(x, rng):
-            x = x.copy()
-            x[: obj.n_knot] += smooth_noise(rng, plan.frames + 1, 48, settings.basin_stepsize_rad,
-                                            settings.basin_smooth_frames).reshape(-1)
-            if free:
-                x[obj.n_knot:] += rng.normal(0, 0.1 * settings.basin_stepsize_rad, 108)
-            return x
-
-        mask = None
-        if not free:
-            mask = np.ones(obj.n_vars)
-            mask[obj.n_knot:] = 0.0
-        ev = basin.Evaluator(lambda x: _single(obj, x, args), lambda X: obj.value_and_grad_rows(X, args),
-                             basin.batch_rows(settings), cancel, on_best, mask)
-        x0 = window_start_point(obj.n_vars, plan, start, guess, prev if settings.warm_start else None)
-        kin_root = args[3][:, :3]
-        try:
-            basin.basin_hopping(ev, x0, settings, rng, perturb, on_step)
-            for extra in range(settings.guard_rounds if settings.guard_root_m > 0 else 0):
-                if ev.best_frames is None or window_root_error_m(ev.best_frames, kin_root) <= settings.guard_root_m:
-                    break
-                guarded.add(wi)
-                # a fresh start from the best point (new curvature pairs, new perturbations): the
-                # window's search had stalled on a contact kink or in a basin that drifts
-                basin.basin_hopping(ev, ev.best_x, settings, np.random.default_rng([settings.seed, wi, extra + 1]),
-                                    perturb, on_step)
-        except Cancelled:
-            cancelled = True
-        best = {"f": ev.best_f, "aux": ev.best_aux}
-        if best["aux"] is None:
-            # a batched search keeps no rollouts: simulate its best point (or, cancelled before the
-            # first evaluation, the start point)
-            if ev.best_x is None:
-                # loss + gradient, not the forward alone: that one may never have been compiled, and
-                # compiling it made a cancel between windows take 16 s in the studio
-                f0, _, aux0 = obj.value_and_grad(x0, args)
-                best["f"], best["aux"] = f0, aux0
-            else:
-                best["aux"] = obj.value_and_grad(ev.best_x, args)[2]
-        prev = (start, np.asarray(ev.best_x if ev.best_x is not None else x0))
-        if not np.isfinite(best["f"]):
-            # every point of this window simulated to NaN/inf: keep the finished windows (the rest of
-            # the clip stays kinematic, as after a cancel) and say so, rather than go on from NaN
-            nonfinite = True
-            break
-        qf, vf, _, u, q_before, v_before = (np.asarray(a) if not isinstance(a, dict) else a for a in best["aux"])
-        jumps.append(float(np.linalg.norm(qf[0, :3] - base_q0[:3])) if soft else 0.0)
-        # keep this window up to the next window's start (or to its end for the last one)
-        stop = plan.starts[wi + 1] if wi + 1 < len(plan.starts) and not cancelled else start + plan.frames
-        keep = stop - start
-        qpos_frames[start: stop + 1] = qf[: keep + 1]
-        state_q[start: stop + 1] = qf[: keep + 1]
-        state_v[start: stop + 1] = vf[: keep + 1]
-        # per-step states (state before each step) for kinetics
-        step_q.append(q_before[: keep * n])
-        step_v.append(v_before[: keep * n])
-        step_u.append(u[: keep * n])
-        if progress is not None:
-            progress(Progress(wi, len(plan.starts), counters["basin"], counters["iter"], ev.evaluations,
-                              best["f"], best["f"], qpos_frames.copy(), time.time() - t0))
-        if cancelled:
+        stitch = Stitcher.resumed(plan, resume)
+    cancelled = nonfinite = False
+    for wi in range(first, len(plan.starts)):
+        x_best, cancelled, nonfinite = _solve_window(obj, setup, settings, plan, wi, stitch, guess,
+                                                     prev if settings.warm_start else None, progress, cancel, t0)
+        prev = (plan.starts[wi], x_best)
+        if cancelled or nonfinite:
             break
         if on_window is not None:
-            on_window(Checkpoint(fingerprint, wi + 1, qpos_frames.copy(), state_q.copy(), state_v.copy(),
-                                 np.concatenate(step_q), np.concatenate(step_v), np.concatenate(step_u),
-                                 np.asarray(history), np.asarray(jumps), prev[1].copy()))
-    return {
-        "plan": plan, "options": obj.options, "model": obj.model,
-        "qpos_frames": qpos_frames,
-        "qpos_steps": np.concatenate(step_q) if step_q else np.zeros((0, 71)),
-        "qvel_steps": np.concatenate(step_v) if step_v else np.zeros((0, 54)),
-        "targets_steps": np.concatenate(step_u) if step_u else np.zeros((0, 16, 3)),
-        "loss_history": np.asarray(history), "cancelled": cancelled, "nonfinite": nonfinite,
-        "join_jumps_m": np.asarray(jumps),
-        "frames_done": stop + 1 if step_q else 0,
-        "guarded_windows": sorted(guarded),
-    }
+            on_window(stitch.checkpoint(fingerprint, wi + 1, x_best))
+    return stitch.result(obj.options, obj.model, cancelled, nonfinite)
+
+
+def _solve_window(obj: WindowObjective, setup, settings: Settings, plan: WindowPlan, wi: int, stitch: Stitcher,
+                  guess: np.ndarray, prev: tuple[int, np.ndarray] | None, progress, cancel,
+                  t0: float) -> tuple[np.ndarray, bool, bool]:
+    """Basin-hop window wi (its start from the first guess and, warm-started, prev = (previous
+    window's start, its best x)), then keep its frames up to the next window's start in stitch.
+    Returns (its best point, cancelled, nonfinite); a non-finite window keeps nothing."""
+    start = plan.starts[wi]
+    rng = np.random.default_rng([settings.seed, wi])
+    soft = wi > 0 and settings.join == "soft"
+    free = wi == 0 or soft
+    if wi > 0:
+        base_q0, base_v0 = stitch.state_at(start)
+    else:
+        base_q0, base_v0 = setup.kin_qpos_frames[0], setup.kin_qvel_frames[0]
+    args = _window_args(setup, plan, start, base_q0, base_v0, free, 1.0 if soft else 0.0)
+    counters = {"basin": 0, "iter": 0}
+
+    def on_best(ev):
+        if progress is not None:
+            progress(Progress(wi, len(plan.starts), counters["basin"], counters["iter"], ev.evaluations,
+                              ev.best_f, ev.best_f, stitch.preview([(start, ev.best_frames)]), time.time() - t0))
+
+    def on_step(basin_index, steps_taken):
+        counters["basin"], counters["iter"] = basin_index, steps_taken
+        stitch.history.append(ev.best_f)
+
+    layout = obj.layout
+
+    def perturb(x, rng):
+        x = x.copy()
+        x[layout.knot_slice] += smooth_noise(rng, plan.frames + 1, 48, settings.basin_stepsize_rad,
+                                             settings.basin_smooth_frames).reshape(-1)
+        if free:
+            x[layout.init_slice] += rng.normal(0, 0.1 * settings.basin_stepsize_rad, N_INIT)
+        return x
+
+    mask = None
+    if not free:
+        mask = np.ones(obj.n_vars)
+        mask[layout.init_slice] = 0.0
+    ev = basin.Evaluator(lambda x: _single(obj, x, args), lambda X: obj.value_and_grad_rows(X, args),
+                         basin.batch_rows(settings), cancel, on_best, mask)
+    x0 = window_start_point(obj.n_vars, plan, start, guess, prev)
+    kin_root = args.kin_q[:, :3]
+    cancelled = False
+    try:
+        basin.basin_hopping(ev, x0, settings, rng, perturb, on_step)
+        for extra in range(settings.guard_rounds if settings.guard_root_m > 0 else 0):
+            if ev.best_frames is None or window_root_error_m(ev.best_frames, kin_root) <= settings.guard_root_m:
+                break
+            stitch.guarded.add(wi)
+            # a fresh start from the best point (new curvature pairs, new perturbations): the
+            # window's search had stalled on a contact kink or in a basin that drifts
+            basin.basin_hopping(ev, ev.best_x, settings, np.random.default_rng([settings.seed, wi, extra + 1]),
+                                perturb, on_step)
+    except Cancelled:
+        cancelled = True
+    best_f, best_aux = ev.best_f, ev.best_aux
+    if best_aux is None:
+        # a batched search keeps no rollouts: simulate its best point (or, cancelled before the
+        # first evaluation, the start point)
+        if ev.best_x is None:
+            # loss + gradient, not the forward alone: that one may never have been compiled, and
+            # compiling it made a cancel between windows take 16 s in the studio
+            best_f, _, best_aux = obj.value_and_grad(x0, args)
+        else:
+            best_aux = obj.value_and_grad(ev.best_x, args)[2]
+    x_best = np.asarray(ev.best_x if ev.best_x is not None else x0)
+    if not np.isfinite(best_f):
+        # every point of this window simulated to NaN/inf: keep the finished windows (the rest of
+        # the clip stays kinematic, as after a cancel) and say so, rather than go on from NaN
+        return x_best, cancelled, True
+    # keep this window up to the next window's start (or to its end for the last one)
+    stop = plan.starts[wi + 1] if wi + 1 < len(plan.starts) and not cancelled else start + plan.frames
+    stitch.keep(start, stop, best_aux, joined=soft)
+    if progress is not None:
+        progress(Progress(wi, len(plan.starts), counters["basin"], counters["iter"], ev.evaluations,
+                          best_f, best_f, stitch.qpos_frames.copy(), time.time() - t0))
+    return x_best, cancelled, False
 
 
 def window_root_error_m(qpos_frames: np.ndarray, kin_root_m: np.ndarray) -> float:
