@@ -116,10 +116,18 @@ class Settings:
 #:     body had been handed on from window to window with too much speed and walked ahead);
 #:   - w_jerk 10 with the three above: TV 0.413 -> 0.298 (kinematics 0.286), foot skate 0.0 -> 1.8 %,
 #:     MPJPE-G 30.4 -> 31.5 mm.
+#: - the fall guard (5 cm, 2 more rounds) and w_joint 1.0 (the paper's 100:1 ratio of w_r to w_j,
+#:   which the 10x root weight had made 1000:1), one run each on 4 s of Bandai walk: MPJPE-G 208.6
+#:   -> 98.9 mm with the guard alone, -> 37.0 mm with both (82.4 with seed 1), -> 120.6 with w_joint
+#:   alone; the body no longer stumbles and turns 145 degrees mid-clip. On CMU 02_01 the guard alone
+#:   changed nothing (37.7) and both gave 46.7 mm. Tried and not kept, with both on (Bandai walk):
+#:   kd 40 (111.6), w_smooth 1.0 (99.4), w_landmark 100 (42.2), 21-frame windows with 10 frames of
+#:   look-ahead (60.6).
 PRESETS: dict[str, Settings] = {
     "paper": Settings(),
     "fast": Settings(window_steps=101, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0,
-                     w_root=100.0, w_slide=1000.0, w_smooth=0.1, w_root_vel=10.0, w_jerk=10.0),
+                     w_root=100.0, w_joint=1.0, w_slide=1000.0, w_smooth=0.1, w_root_vel=10.0, w_jerk=10.0,
+                     guard_root_m=0.05, guard_rounds=2),
 }
 #: what `diffphy reconstruct`, the studio and the benches use unless told otherwise: the paper's
 #: constants take hours per clip on a CPU, and on the clean accuracy bench "fast" was also the more

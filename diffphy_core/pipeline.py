@@ -277,5 +277,6 @@ def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_
                   "stopped": stopped,
                   # soft joins: how far (mm) each window's start moved off its predecessor's state
                   "join_jumps_mm": [round(1e3 * float(j), 1) for j in out.join_jumps_m],
+                  "guarded_windows": [int(w) for w in out.guarded_windows],
                   "steps_per_frame": plan.steps_per_frame, "window_frames": plan.frames,
                   "window_starts": plan.starts})

@@ -94,11 +94,11 @@ def test_gt_has_a_swing_phase_a_squat_and_stays_balanced(demo, mj):
 
 def test_gt_joints_within_anatomical_limits_and_smooth(demo):
     _, _, qpos, _, _, _ = demo
-    rv = quat.log(synth.motion.split_qpos(qpos)[2])
+    rv = quat.log(skeleton.split_qpos(qpos)[2])
     lim = skeleton.joint_limits_array()
     assert np.all(rv >= lim[None, :, :, 0] - 1e-9) and np.all(rv <= lim[None, :, :, 1] + 1e-9)
     # no pose jumps: the body moves slowly (< 1 m/s), only the waving hand faster (< 3 m/s)
-    _, _, lm = body.forward_kinematics(synth.motion.demo_body(synth.motion.load_motion()), *synth.motion.split_qpos(qpos))
+    _, _, lm = body.forward_kinematics(synth.motion.demo_body(synth.motion.load_motion()), *skeleton.split_qpos(qpos))
     speed = np.linalg.norm(np.diff(lm, axis=0), axis=-1).max(0) * FPS
     arms = np.array([n.endswith(("elbow", "wrist")) for n in skeleton.LANDMARKS])
     assert speed[~arms].max() < 1.0 and speed[arms].max() < 3.0
