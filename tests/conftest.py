@@ -74,3 +74,16 @@ def tiny_objective(demo_setup, tiny_settings):
 
     plan = optimize.plan_windows(demo_setup.n_frames, demo_setup.fps, tiny_settings)
     return optimize.cached_objective(demo_setup, tiny_settings, plan)
+
+
+#: test files whose tests compile a window rollout + gradient or drive the studio: the fast lane
+#: (`pytest -m "not slow"`, README) leaves them to the full suite, which CI runs
+_SLOW_FILES = {"test_pipeline.py", "test_continuity.py", "test_guard.py", "test_reliability_crash.py",
+               "test_reliability_runs.py", "test_studio_app.py", "test_studio_resume.py", "test_studio_browser.py",
+               "test_cli_reconstruct.py", "test_sim.py"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.path.name in _SLOW_FILES or item.get_closest_marker("browser") is not None:
+            item.add_marker(pytest.mark.slow)
