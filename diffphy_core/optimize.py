@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
@@ -29,6 +29,14 @@ from .errors import Cancelled
 from .losses import LossWeights
 from .stitch import Checkpoint, OptimizeResult, Stitcher
 from .window_inputs import N_INIT, DecisionLayout, ModelConstants, WindowArgs
+
+if TYPE_CHECKING:
+    import jax
+    import mujoco
+
+    from .body import BodyShape
+    from .pipeline import Setup
+    from .sim import SimOptions
 
 
 @dataclasses.dataclass
@@ -151,7 +159,7 @@ JOINS = ("continuous", "soft")
 FIRST_GUESSES = ("contact", "kinematic")
 
 
-def first_guess_knots(setup, settings: Settings, model) -> np.ndarray:
+def first_guess_knots(setup: Setup, settings: Settings, model: mujoco.MjModel) -> np.ndarray:
     """(T, 16, 3) rad: the PD-target offsets each window's search starts from (Settings.first_guess)."""
     T = setup.kin_qpos_frames.shape[0]
     if settings.first_guess == "kinematic":
@@ -237,7 +245,7 @@ class WindowKernel:
     loss_fn(x (n_vars,), args: WindowArgs, consts: ModelConstants) -> (loss, aux); x is laid out
     as `layout` (window_inputs.DecisionLayout) says."""
 
-    def __init__(self, model, options, settings: Settings, plan: WindowPlan):
+    def __init__(self, model: mujoco.MjModel, options: SimOptions, settings: Settings, plan: WindowPlan) -> None:
         import jax
         import jax.numpy as jnp
 
@@ -312,7 +320,7 @@ class WindowKernel:
         self.rows_vg = None
         self.joints: dict = {}  # parallel.JointObjective per window layout
 
-    def model_constants(self, model, setup):
+    def model_constants(self, model: mujoco.MjModel, setup: Setup) -> ModelConstants | None:
         """The ModelConstants of a model of this structure and its setup; None if the structure differs."""
         import jax
         import jax.numpy as jnp
@@ -337,7 +345,7 @@ class WindowKernel:
             foot_radius_m=jnp.asarray(np.asarray(setup.body.capsule_radius_m)[feet]))
 
     @staticmethod
-    def foot_capsules(shape) -> np.ndarray:
+    def foot_capsules(shape: BodyShape) -> np.ndarray:
         """Indices of the foot capsules (the l_ankle / r_ankle bodies'), the points of L_s."""
         ids = [skeleton.BODIES.index(b) for b in ("l_ankle", "r_ankle")]
         return np.flatnonzero(np.isin(np.asarray(shape.capsule_body), ids))
@@ -354,7 +362,8 @@ class _Offsets:
 _KERNELS: list = []
 
 
-def window_kernel(model, options, setup, settings: Settings, plan: WindowPlan):
+def window_kernel(model: mujoco.MjModel, options: SimOptions, setup: Setup, settings: Settings,
+                  plan: WindowPlan) -> tuple[WindowKernel, ModelConstants]:
     """(kernel, consts): a compiled WindowKernel that fits this model (made if none does) and the
     model's and setup's constants for it."""
     key = (options, settings.weights(), plan.frames, plan.steps_per_frame)
@@ -370,7 +379,7 @@ def window_kernel(model, options, setup, settings: Settings, plan: WindowPlan):
     return kernel, kernel.model_constants(model, setup)
 
 
-def sim_options(settings: Settings, plan: WindowPlan):
+def sim_options(settings: Settings, plan: WindowPlan) -> SimOptions:
     """The simulation options of a run: the plan's step and the settings' gains and speed knobs."""
     from . import sim
 
@@ -383,7 +392,7 @@ class WindowObjective:
     The compiled code is a shared WindowKernel; options overrides the SimOptions that the settings
     give (the speed benchmark's knobs)."""
 
-    def __init__(self, setup, settings: Settings, plan: WindowPlan, options=None):
+    def __init__(self, setup: Setup, settings: Settings, plan: WindowPlan, options: SimOptions | None = None) -> None:
         from . import sim
 
         self.setup, self.settings, self.plan = setup, settings, plan
@@ -393,7 +402,7 @@ class WindowObjective:
         self.layout = self.kernel.layout
         self.n_knot, self.n_vars = self.layout.n_knot, self.layout.n_vars
 
-    def value_and_grad_rows(self, X, args):
+    def value_and_grad_rows(self, X: np.ndarray, args: WindowArgs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Loss, gradient and per-frame states at M points of one window (vmap, args shared):
         X (M, n_vars) -> (f (M,), g (M, n_vars), qpos_frames (M, F+1, 71)), numpy. A new M
         compiles anew, so callers keep M fixed (basin.batch_rows)."""
@@ -409,7 +418,7 @@ class WindowObjective:
         f, g, qf = k.rows_vg(X, args, self.consts)
         return np.asarray(f), np.asarray(g), np.asarray(qf)
 
-    def batched_value_and_grad(self, X, batched_args: WindowArgs):
+    def batched_value_and_grad(self, X: np.ndarray, batched_args: WindowArgs) -> tuple[jax.Array, jax.Array]:
         """Loss and gradient of B independent problems at once (vmap): X (B, n_vars), every field of
         batched_args with a leading B axis. Returns (f (B,), g (B, n_vars)); the aux rollouts stay
         on the device."""
@@ -421,15 +430,15 @@ class WindowObjective:
                                             in_axes=(0, 0, None)))
         return k.batched_vg(X, batched_args, self.consts)
 
-    def simulate(self, qpos0, qvel0, targets):
+    def simulate(self, qpos0: np.ndarray, qvel0: np.ndarray, targets: np.ndarray) -> tuple[jax.Array, jax.Array]:
         """This setup's PD rollout (sim.MjxRollout.rollout), jitted: (S, 71), (S, 54) after each step."""
         return self.kernel.simulate(qpos0, qvel0, targets, self.consts.mx)
 
-    def value_and_grad(self, x, args: WindowArgs):
+    def value_and_grad(self, x: np.ndarray, args: WindowArgs) -> tuple[float, np.ndarray, tuple]:
         (f, aux), g = self.kernel.vg(x, args, self.consts)
         return float(f), np.asarray(g), aux
 
-    def value(self, x, args: WindowArgs):
+    def value(self, x: np.ndarray, args: WindowArgs) -> tuple[float, tuple]:
         f, aux = self.kernel.fwd(x, args, self.consts)
         return float(f), aux
 
@@ -437,7 +446,7 @@ class WindowObjective:
 _OBJECTIVES: dict = {}
 
 
-def cached_objective(setup, settings: Settings, plan: WindowPlan) -> WindowObjective:
+def cached_objective(setup: Setup, settings: Settings, plan: WindowPlan) -> WindowObjective:
     """A compiled WindowObjective for this body, scene, camera and settings, reused within the
     process (the studio's second run, the next clip of a batch with the same body); the persistent
     JAX cache serves repeats across processes."""
@@ -473,7 +482,7 @@ def _window_args(setup, plan: WindowPlan, start: int, base_q0, base_v0, free_ini
                       join_weight=np.float64(join_weight))
 
 
-def run_fingerprint(setup, settings: Settings, plan: WindowPlan) -> str:
+def run_fingerprint(setup: Setup, settings: Settings, plan: WindowPlan) -> str:
     """Hash of everything a window's result depends on (inputs, body, scene, settings but the
     optimiser mode, plan): a checkpoint resumes only the run that wrote it."""
     import hashlib
@@ -489,7 +498,7 @@ def run_fingerprint(setup, settings: Settings, plan: WindowPlan) -> str:
     return h.hexdigest()
 
 
-def optimize(setup, settings: Settings, progress: Callable[[Progress], None] | None = None,
+def optimize(setup: Setup, settings: Settings, progress: Callable[[Progress], None] | None = None,
              cancel: Callable[[], bool] | None = None, objective: WindowObjective | None = None,
              resume: Checkpoint | None = None, on_window: Callable[[Checkpoint], None] | None = None) -> OptimizeResult:
     """Run windowed Basin-BFGS, one window after the other (`_solve_window`). Returns the stitched
