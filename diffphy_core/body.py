@@ -7,11 +7,19 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from . import quat, skeleton
 from .skeleton import BODIES, DEFAULT_OFFSETS_M
+
+if TYPE_CHECKING:
+    import jax
+    import mujoco
+    from jax.typing import ArrayLike
+
+    from .estimates import KinematicEstimates
 
 #: de Leva (1996) segment mass fractions (male adults), assigned to our bodies; they sum to 1.
 DE_LEVA_MASS_FRACTION: dict[str, float] = {
@@ -183,7 +191,7 @@ def measure_segments(landmarks_3d: np.ndarray, mapped: np.ndarray | None = None)
     return lengths
 
 
-def body_from_estimates(est, height_m: float | None = None, mass_kg: float | None = None,
+def body_from_estimates(est: KinematicEstimates, height_m: float | None = None, mass_kg: float | None = None,
                         radius_scale: float = 1.0) -> BodyShape:
     """Personalise the body from KinematicEstimates' 3D joints (+ optional height/mass)."""
     lm3, _, _ = est.landmarks()
@@ -193,7 +201,8 @@ def body_from_estimates(est, height_m: float | None = None, mass_kg: float | Non
 
 
 # ---------------------------------------------------------------- forward kinematics
-def forward_kinematics(shape: BodyShape, root_pos, root_quat, joint_quats):
+def forward_kinematics(shape: BodyShape, root_pos: ArrayLike, root_quat: ArrayLike, joint_quats: ArrayLike,
+                       ) -> tuple[np.ndarray | jax.Array, np.ndarray | jax.Array, np.ndarray | jax.Array]:
     """World poses of every body and landmark (numpy or JAX arrays).
 
     root_pos (..., 3) m, root_quat (..., 4), joint_quats (..., 16, 4) local rotations.
@@ -214,7 +223,7 @@ def forward_kinematics(shape: BodyShape, root_pos, root_quat, joint_quats):
     return body_pos, body_quat, lm
 
 
-def capsule_endpoints_world(shape: BodyShape, body_pos, body_quat):
+def capsule_endpoints_world(shape: BodyShape, body_pos: ArrayLike, body_quat: ArrayLike) -> np.ndarray | jax.Array:
     """(..., G, 2, 3) capsule end points in the world from body poses (..., 17, 3/4)."""
     xp = quat._xp(body_pos)
     b = shape.capsule_body
@@ -236,7 +245,7 @@ CONTACT_SETS = {
 
 
 def body_spec(shape: BodyShape, kd: float = 5.0, armature: float = 0.01, friction: float = 0.8,
-              contact: str = "all"):
+              contact: str = "all") -> mujoco.MjSpec:
     """MjSpec with the body under the worldbody: free root, 16 ball joints (damping = kd, so the
     derivative term of the PD controller is integrated implicitly), capsules whose masses follow
     de Leva with inertia from their geometry, and a site per landmark."""
@@ -273,7 +282,7 @@ def _capsule_volume(fromto, r) -> float:
     return float(np.pi * r * r * L + 4.0 / 3.0 * np.pi * r ** 3)
 
 
-def landmark_site_ids(model) -> np.ndarray:
+def landmark_site_ids(model: mujoco.MjModel) -> np.ndarray:
     """(22,) MuJoCo site ids of the landmarks in LANDMARKS order (MuJoCo sorts sites by body)."""
     import mujoco
 

@@ -5,7 +5,13 @@ corner of the image.
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:
+    import jax
+    from jax.typing import ArrayLike
 
 #: focal length in pixels when the estimator gave none: max(width, height), i.e. a horizontal
 #: field of view of about 53 degrees for a landscape frame (a typical phone main camera).
@@ -18,7 +24,7 @@ def default_intrinsics(width_px: int, height_px: int) -> np.ndarray:
     return np.array([f, f, width_px / 2.0, height_px / 2.0])
 
 
-def project(points_cam, intrinsics):
+def project(points_cam: ArrayLike, intrinsics: ArrayLike) -> np.ndarray | jax.Array:
     """Project (..., 3) camera-frame points (m) to (..., 2) pixels. Works on numpy and JAX arrays.
 
     Points at or behind the camera get their depth clamped to 1 cm so the result stays finite.
@@ -37,7 +43,7 @@ def project(points_cam, intrinsics):
     return xp.stack([u, v], -1)
 
 
-def transform_points(T_4x4, points):
+def transform_points(T_4x4: ArrayLike, points: ArrayLike) -> np.ndarray | jax.Array:
     """Apply a rigid 4x4 transform to (..., 3) points."""
     return points @ T_4x4[:3, :3].T + T_4x4[:3, 3]
 

@@ -19,9 +19,14 @@ for a track that is not physically consistent). Scene boxes are not contact cand
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from . import quat, retarget, skeleton
+
+if TYPE_CHECKING:
+    import mujoco
 
 #: a foot point this close to the ground (m) may carry force in the first guess
 CONTACT_CANDIDATE_M = 0.04
@@ -36,7 +41,7 @@ SMOOTH_FRAMES = 2.0
 RIDGE = 1e-4
 
 
-def track_derivatives(qpos: np.ndarray, fps: float, sigma_frames: float = SMOOTH_FRAMES):
+def track_derivatives(qpos: np.ndarray, fps: float, sigma_frames: float = SMOOTH_FRAMES) -> tuple[np.ndarray, np.ndarray]:
     """(qvel (T, 54), qacc (T, 54)) of a track (T, 71) by smoothed finite differences (m/s, rad/s, /s^2)."""
     from scipy.ndimage import gaussian_filter1d
 
@@ -69,7 +74,8 @@ def _foot_points(model, data, foot_bodies):
     return pts
 
 
-def feedforward_offsets(model, qpos: np.ndarray, fps: float, kp: float, friction: float = 0.8):
+def feedforward_offsets(model: mujoco.MjModel, qpos: np.ndarray, fps: float, kp: float,
+                        friction: float = 0.8) -> tuple[np.ndarray, np.ndarray]:
     """PD-target offsets (T, 16, 3) rad, in the knot layout of `optimize` (added to log(q_kin)), and
     per frame the vertical ground force of the first guess (T,) N.
 

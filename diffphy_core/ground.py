@@ -34,7 +34,8 @@ def _check_qpos(qpos, name="qpos"):
     return q
 
 
-def surface_points(shape: body.BodyShape, qpos, samples_per_capsule: int = 16):
+def surface_points(shape: body.BodyShape, qpos: np.ndarray, samples_per_capsule: int = 16,
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """Points on the capsules' axes and their radii: the body surface as sphere-swept points.
 
     qpos (T, 71) in any frame. Returns centres (T, G * samples, 3) m and radii (G * samples,) m;
@@ -52,7 +53,8 @@ def surface_points(shape: body.BodyShape, qpos, samples_per_capsule: int = 16):
     return pts.reshape(T, -1, 3), radii
 
 
-def plane_cost(normal, offset_m, centres, radii, k: int = 20, clip_m: float = 0.20):
+def plane_cost(normal: np.ndarray, offset_m: float, centres: np.ndarray, radii: np.ndarray, k: int = 20,
+               clip_m: float = 0.20) -> tuple[float, np.ndarray, float]:
     """Paper eq. 1 for one plane: sum over frames of the k smallest signed distances, each
     clipped at clip_m from above, squared. normal (3,) unit; centres (T, P, 3); radii (P,).
     Returns (cost m^2, gradient w.r.t. normal (3,), gradient w.r.t. offset); the radii do not
@@ -79,12 +81,13 @@ def sample_masses_kg(shape: body.BodyShape, samples_per_capsule: int = 16) -> np
     return np.repeat(m / samples_per_capsule, samples_per_capsule)
 
 
-def centre_of_mass(centres, masses_kg) -> np.ndarray:
+def centre_of_mass(centres: np.ndarray, masses_kg: np.ndarray) -> np.ndarray:
     """(T, 3) the body's centre of mass from the sample centres (T, P, 3) and their masses (P,)."""
     return np.einsum("tpc,p->tc", centres, masses_kg) / np.sum(masses_kg)
 
 
-def contact_weights(centres, radii, normal, band_m: float):
+def contact_weights(centres: np.ndarray, radii: np.ndarray, normal: np.ndarray, band_m: float,
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """Soft contact of every surface point with the plane of normal `normal` through the body's low
     points: (weights (T, P) in [0, 1], surface points (T, P, 3)).
 
@@ -132,7 +135,7 @@ def _envelope_plane(centres, radii, n_start, n_prior, spread_prior_m: float, per
     return n, contact_weights(centres, radii, n, band_m)[0]
 
 
-def support_up(com_m, surface_points_m, weights) -> np.ndarray:
+def support_up(com_m: np.ndarray, surface_points_m: np.ndarray, weights: np.ndarray) -> np.ndarray | None:
     """(3,) mean unit direction, over the frames with ground contact, from the frame's contact
     centroid (surface points (T, P, 3) weighted by contact (T, P)) to its centre of mass (T, 3).
 
@@ -151,7 +154,7 @@ def support_up(com_m, surface_points_m, weights) -> np.ndarray:
     return up / max(np.linalg.norm(up), 1e-12)
 
 
-def contact_scatter_m(centres, radii, normal) -> float:
+def contact_scatter_m(centres: np.ndarray, radii: np.ndarray, normal: np.ndarray) -> float:
     """How far the frames' lowest points scatter about the plane of normal `normal` (m): the gap
     between their median and 5th percentile heights over 1.645 (a normal distribution's sigma).
     Frames in the air only raise the median; millimetres for mocap and clean tracks, centimetres
@@ -160,7 +163,8 @@ def contact_scatter_m(centres, radii, normal) -> float:
     return float((np.percentile(low, 50) - np.percentile(low, 5)) / 1.645)
 
 
-def robust_plane_normal(centres, radii, masses_kg, n_prior, contact_spread_m: float = 0.03,
+def robust_plane_normal(centres: np.ndarray, radii: np.ndarray, masses_kg: np.ndarray, n_prior: np.ndarray,
+                        contact_spread_m: float = 0.03,
                         support_sigma_rad: float = 0.08, rounds: int = 20) -> np.ndarray:
     """(3,) unit normal of the ground under the contact points, balanced against `support_up`.
 
@@ -194,7 +198,7 @@ def _angle_deg(a, b) -> float:
     return float(np.degrees(np.arccos(np.clip(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)), -1.0, 1.0))))
 
 
-def body_up(shape: body.BodyShape, qpos) -> np.ndarray:
+def body_up(shape: body.BodyShape, qpos: np.ndarray) -> np.ndarray:
     """(3,) mean direction from the pelvis to the neck over the clip, in the poses' frame.
 
     People stand, walk and run upright on average; the forward lean of a walk lies along the
@@ -215,7 +219,8 @@ def _tangent_basis(n):
     return e1, np.cross(n, e1)
 
 
-def fit_plane(centres, radii, n_init, k: int = 20, clip_m: float = 0.20, tilt_prior: float = 1.0):
+def fit_plane(centres: np.ndarray, radii: np.ndarray, n_init: np.ndarray, k: int = 20, clip_m: float = 0.20,
+              tilt_prior: float = 1.0) -> tuple[np.ndarray, float]:
     """Minimise eq. 1 over planes. Returns the unit normal (3,) and offset d (m) in the frame of
     the centres. The normal is normalize(n_init + a e1 + b e2) (two tilts) with n_init from
     `robust_plane_normal`; tilt_prior * T * (a^2 + b^2) (m^2 per rad^2 and frame) is added to
@@ -245,7 +250,7 @@ def fit_plane(centres, radii, n_init, k: int = 20, clip_m: float = 0.20, tilt_pr
     return n, float(res.x[2])
 
 
-def fit_offset(normal, centres, radii, k: int = 20, clip_m: float = 0.20) -> float:
+def fit_offset(normal: np.ndarray, centres: np.ndarray, radii: np.ndarray, k: int = 20, clip_m: float = 0.20) -> float:
     """Eq. 1 over the offset alone (m): the height of the plane of unit normal `normal` under the
     k lowest points of every frame, frames in the air clipped (see `plane_cost`)."""
     n = np.asarray(normal, np.float64) / np.linalg.norm(normal)
@@ -298,7 +303,7 @@ CONTACT_SIGMA_FLOOR_M = 0.001
 EXACT_CONTACT_M = 0.0015
 
 
-def foot_samples(shape: body.BodyShape, samples_per_capsule: int = 16):
+def foot_samples(shape: body.BodyShape, samples_per_capsule: int = 16) -> tuple[np.ndarray, np.ndarray]:
     """Which of `surface_points`' samples lie on the feet: (indices (P,), foot (P,): 0 left, 1 right)."""
     idx, foot = [], []
     for k, s in enumerate("lr"):
@@ -309,7 +314,7 @@ def foot_samples(shape: body.BodyShape, samples_per_capsule: int = 16):
     return np.concatenate(idx), np.concatenate(foot)
 
 
-def speed_across_view_m_s(points_cam, fps: float) -> np.ndarray:
+def speed_across_view_m_s(points_cam: np.ndarray, fps: float) -> np.ndarray:
     """(T, P) speed (m/s) of points (T, P, 3) in the camera frame, without its component along the
     line of sight: a monocular estimate's depth error moves a still foot along that line, while a
     real motion shows in the image. The larger of a quadratic Savitzky-Golay derivative over 0.2 s
@@ -342,7 +347,8 @@ def _solve_tridiagonal(band, rhs):
     return solveh_banded(band, rhs)
 
 
-def depth_drift_m(points_cam, weights, rays, smooth: float = DEPTH_DRIFT_SMOOTH, normal=None) -> np.ndarray:
+def depth_drift_m(points_cam: np.ndarray, weights: np.ndarray, rays: np.ndarray, smooth: float = DEPTH_DRIFT_SMOOTH,
+                  normal: np.ndarray | None = None) -> np.ndarray:
     """(T,) the depth error of each frame (m) along its line of sight `rays` (T, 3, unit): a
     monocular estimate places the whole body too near or too far, frame by frame, so a still foot
     slides along the line of sight. points_cam (T, P, 3), weights (T, P): how still and in contact
@@ -419,11 +425,13 @@ def _plane_with_wandering_height(G, z, w, frame, T, q_diag, q_off, R, Rt):
     return g, Mb - MB @ g
 
 
-def static_contact_normal(centres, radii, masses_kg, feet_idx, foot, fps: float, n_start, rays=None,
+def static_contact_normal(centres: np.ndarray, radii: np.ndarray, masses_kg: np.ndarray, feet_idx: np.ndarray,
+                          foot: np.ndarray, fps: float, n_start: np.ndarray, rays: np.ndarray | None = None,
                           still_speed_m_s: float = STILL_SPEED_M_S, wander_m: float = HEIGHT_WANDER_M,
                           wander_s: float = HEIGHT_WANDER_S, correlation_s: float = CONTACT_CORRELATION_S,
                           support_sigma_deg: float = SUPPORT_SIGMA_DEG, sigma_floor_m: float = CONTACT_SIGMA_FLOOR_M,
-                          band_start_m: float = 0.05, iterations: int = 40):
+                          band_start_m: float = 0.05, iterations: int = 40,
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """(unit normal (3,), the plane's height along it per frame (T,) m, contact weights (T, P)) of
     the ground under the feet's still contact points, or None when no foot stands still near a
     common plane. centres (T, G*S, 3), radii (G*S,) from `surface_points`; feet_idx, foot from
@@ -511,7 +519,7 @@ def static_contact_normal(centres, radii, masses_kg, feet_idx, foot, fps: float,
     return out[:3] if again is None else again[:3]
 
 
-def world_from_plane(normal_cam, offset_m: float, origin_cam) -> np.ndarray:
+def world_from_plane(normal_cam: np.ndarray, offset_m: float, origin_cam: np.ndarray) -> np.ndarray:
     """(4, 4) world_from_camera for the ground n . x + d = 0 (camera frame).
 
     World z = n (up), the ground is z = 0, world x = the camera's optical axis projected onto the
@@ -534,8 +542,9 @@ def world_from_plane(normal_cam, offset_m: float, origin_cam) -> np.ndarray:
     return T
 
 
-def estimate_ground(shape: body.BodyShape, qpos_cam, k: int = 20, clip_m: float = 0.20,
-                    up_hint_cam=(0.0, -1.0, 0.0), fps: float = 30.0) -> np.ndarray:
+def estimate_ground(shape: body.BodyShape, qpos_cam: np.ndarray, k: int = 20, clip_m: float = 0.20,
+                    up_hint_cam: tuple[float, float, float] | np.ndarray = (0.0, -1.0, 0.0),
+                    fps: float = 30.0) -> np.ndarray:
     """world_from_camera (4, 4) from the body's motion in the camera frame.
 
     qpos_cam (T, 71): poses in the camera frame (OpenCV axes: y points down, so 'up' starts near
@@ -588,7 +597,7 @@ def estimate_ground(shape: body.BodyShape, qpos_cam, k: int = 20, clip_m: float 
     return world_from_plane(n, fit_offset(n, centres, radii, k, clip_m), q[0, :3])
 
 
-def transform_qpos(qpos, transform_4x4) -> np.ndarray:
+def transform_qpos(qpos: np.ndarray, transform_4x4: np.ndarray) -> np.ndarray:
     """Poses (T, 71) moved rigidly by a 4x4 transform: the root's position and orientation change,
     the joints (relative rotations) do not."""
     q = np.array(_check_qpos(qpos), copy=True)
@@ -602,11 +611,11 @@ def transform_qpos(qpos, transform_4x4) -> np.ndarray:
     return q
 
 
-def qpos_to_world(qpos_cam, world_from_camera) -> np.ndarray:
+def qpos_to_world(qpos_cam: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
     """(T, 71) camera-frame poses -> world-frame poses (z up, ground at z = 0)."""
     return transform_qpos(qpos_cam, world_from_camera)
 
 
-def qpos_to_camera(qpos_world, world_from_camera) -> np.ndarray:
+def qpos_to_camera(qpos_world: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
     """(T, 71) world-frame poses -> camera-frame poses (the inverse of `qpos_to_world`)."""
     return transform_qpos(qpos_world, camera.invert_transform(np.asarray(world_from_camera, np.float64)))

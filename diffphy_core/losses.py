@@ -11,6 +11,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+from jax.typing import ArrayLike
 
 from . import camera, quat
 
@@ -28,12 +29,12 @@ class LossWeights:
     landmark: float = 0.0  # L_p, world positions of the landmarks against the kinematic ones (ours; 0 = off)
 
 
-def root_loss(root_sim_m, root_kin_m):
+def root_loss(root_sim_m: ArrayLike, root_kin_m: ArrayLike) -> jax.Array:
     """L_r: mean over frames of the squared distance (m^2) of simulated to kinematic pelvis, (F, 3)."""
     return jnp.mean(jnp.sum((root_sim_m - root_kin_m) ** 2, -1))
 
 
-def joint_loss(quat_sim, quat_kin, frame_mask):
+def joint_loss(quat_sim: ArrayLike, quat_kin: ArrayLike, frame_mask: ArrayLike) -> jax.Array:
     """L_j: mean over good frames and joints of arccos(|q·q̄|) (radians; half the rotation angle).
 
     Written as atan2(|v|, |w|) of q_sim^-1 ⊗ q̄, which equals arccos(|q·q̄|) for unit quaternions and
@@ -45,7 +46,8 @@ def joint_loss(quat_sim, quat_kin, frame_mask):
     return jnp.sum(ang * w) / jnp.maximum(jnp.sum(w), 1.0)
 
 
-def image_loss(landmarks_world_m, keypoints_px, confidence, frame_mask, camera_from_world, intrinsics):
+def image_loss(landmarks_world_m: ArrayLike, keypoints_px: ArrayLike, confidence: ArrayLike, frame_mask: ArrayLike,
+               camera_from_world: ArrayLike, intrinsics: ArrayLike) -> jax.Array:
     """L_i: confidence-weighted mean squared pixel distance of the projected simulated landmarks
     (F, L, 3) to the 2D keypoints (F, L, 2); confidence (F, L) in [0, 1] (0 where undetected)."""
     pc = landmarks_world_m @ camera_from_world[:3, :3].T + camera_from_world[:3, 3]
@@ -55,7 +57,7 @@ def image_loss(landmarks_world_m, keypoints_px, confidence, frame_mask, camera_f
     return jnp.sum(c * d2) / jnp.maximum(jnp.sum(c), 1e-9)
 
 
-def limit_loss(joint_quats, limits_rad):
+def limit_loss(joint_quats: ArrayLike, limits_rad: ArrayLike) -> jax.Array:
     """L_l: mean squared violation (rad^2) of per-joint limits on the rotation-vector components.
 
     joint_quats (F, 16, 4); limits_rad (16, 3, 2) lower/upper."""
@@ -71,7 +73,7 @@ SLIDE_BAND_M = 0.005
 SLIDE_SOFTNESS_M = 0.002
 
 
-def slide_loss(foot_points_m):
+def slide_loss(foot_points_m: ArrayLike) -> jax.Array:
     """L_s: mean over frame pairs of sum_p c_t c_{t+1} |Δxy_p|^2 (m^2) for foot points (F, P, 3)
     (world, z up, ground z = 0), c = logistic((SLIDE_BAND_M - z) / SLIDE_SOFTNESS_M) a soft
     "touching the ground" weight. The paper's foot skate counts feet in contact in both frames that
@@ -82,7 +84,7 @@ def slide_loss(foot_points_m):
     return jnp.mean(jnp.sum(c[1:] * c[:-1] * jnp.sum(d * d, -1), -1))
 
 
-def smooth_loss(knot_offsets_rad):
+def smooth_loss(knot_offsets_rad: ArrayLike) -> jax.Array:
     """L_a: mean over inner frames of |x_{t+1} - 2 x_t + x_{t-1}|^2 (rad^2) of the PD-target offsets
     (F+1, 16, 3): targets that jump from frame to frame make the stiff PD jerk."""
     a = knot_offsets_rad[2:] - 2 * knot_offsets_rad[1:-1] + knot_offsets_rad[:-2]
@@ -94,7 +96,7 @@ def smooth_loss(knot_offsets_rad):
 ROOT_VEL_HALF_SPAN_S = 2.0 / 30.0
 
 
-def kinematic_root_velocity(root_kin_m, frame_dt_s: float, half_span: int | None = None):
+def kinematic_root_velocity(root_kin_m: ArrayLike, frame_dt_s: float, half_span: int | None = None) -> jax.Array:
     """(F, 3) m/s: central differences of the kinematic root (F, 3) over +-half_span frames
     (default ROOT_VEL_HALF_SPAN_S; shorter at the window's ends): a longer span than one frame
     keeps estimator jitter (a 12 mm error is 0.36 m/s at 30 fps over one frame) out of the velocity
@@ -108,14 +110,14 @@ def kinematic_root_velocity(root_kin_m, frame_dt_s: float, half_span: int | None
     return (root_kin_m[hi] - root_kin_m[lo]) / ((hi - lo)[:, None] * frame_dt_s)
 
 
-def root_velocity_loss(root_vel_sim, root_vel_kin):
+def root_velocity_loss(root_vel_sim: ArrayLike, root_vel_kin: ArrayLike) -> jax.Array:
     """L_rv: mean over frames of |v - v̄|^2 ((m/s)^2) of the simulated root's linear velocity (F, 3)
     against the kinematic one (F, 3). Matching the position alone lets a window hand the next one a
     body that is on track but moving too fast; the next window inherits the momentum."""
     return jnp.mean(jnp.sum((root_vel_sim - root_vel_kin) ** 2, -1))
 
 
-def landmark_loss(landmarks_sim_m, landmarks_kin_m, frame_mask):
+def landmark_loss(landmarks_sim_m: ArrayLike, landmarks_kin_m: ArrayLike, frame_mask: ArrayLike) -> jax.Array:
     """L_p: mean over good frames and landmarks of the squared world distance (m^2) of the simulated
     landmarks (F, L, 3) to the kinematic ones (F, L, 3); frame_mask (F,) 1 = use the frame. L_r
     and L_j hold the pelvis and the joint rotations, but a rotation error near the root swings every
@@ -125,7 +127,7 @@ def landmark_loss(landmarks_sim_m, landmarks_kin_m, frame_mask):
     return jnp.sum(d2 * w) / jnp.maximum(jnp.sum(w), 1.0)
 
 
-def jerk_loss(landmarks_m):
+def jerk_loss(landmarks_m: ArrayLike) -> jax.Array:
     """L_v: mean over frames of sum_k |a_{t+1} - a_t|^2 (m^2), a the second difference per frame of
     the landmarks (F, L, 3): the squared counterpart of the TV metric, so a window can trade a
     little tracking for a motion that does not shake."""
@@ -134,7 +136,7 @@ def jerk_loss(landmarks_m):
     return jnp.mean(jnp.sum(d * d, axis=(-1, -2)))
 
 
-def total_loss(terms: dict, w: LossWeights):
+def total_loss(terms: dict[str, jax.Array], w: LossWeights) -> jax.Array:
     total = w.root * terms["root"] + w.joint * terms["joint"] + w.image * terms["image"] + w.limit * terms["limit"]
     if w.slide:
         total = total + w.slide * terms["slide"]

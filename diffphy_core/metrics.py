@@ -32,10 +32,17 @@ Conventions chosen here (the paper leaves them open):
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from . import body as body_mod
 from . import camera, skeleton
+
+if TYPE_CHECKING:
+    from .estimates import KinematicEstimates
+    from .result import ReconstructionResult
+    from .scene import Scene
 
 #: a foot point counts as touching the ground within this height (m): the paper's 5 mm
 CONTACT_HEIGHT_M = 0.005
@@ -69,7 +76,7 @@ def _mean_mm(err_m: np.ndarray, m: np.ndarray):
     return float(err_m[m].mean() * 1000.0) if m.any() else None
 
 
-def mpjpe_g(pred, ref, mask=None):
+def mpjpe_g(pred: np.ndarray, ref: np.ndarray, mask: np.ndarray | None = None) -> float | None:
     """Global mean per-joint position error (mm), no alignment.
 
     pred, ref (T, J, 3) metres in the same frame; mask (T, J) bool, True = count this joint.
@@ -79,7 +86,8 @@ def mpjpe_g(pred, ref, mask=None):
     return _mean_mm(np.linalg.norm(np.nan_to_num(pred - ref), axis=-1), m)
 
 
-def mpjpe(pred, ref, mask=None, root_index: int | None = PELVIS):
+def mpjpe(pred: np.ndarray, ref: np.ndarray, mask: np.ndarray | None = None,
+          root_index: int | None = PELVIS) -> float | None:
     """Per-frame translation-aligned MPJPE (mm): each track minus its root joint per frame.
 
     root_index: joint subtracted (default our pelvis landmark); in frames where it is masked out,
@@ -114,7 +122,7 @@ def similarity_align(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
     return s * Xc @ R.T + my
 
 
-def mpjpe_pa(pred, ref, mask=None):
+def mpjpe_pa(pred: np.ndarray, ref: np.ndarray, mask: np.ndarray | None = None) -> float | None:
     """Procrustes-aligned MPJPE (mm): per frame, scale + rotation + translation of pred onto ref."""
     pred, ref = _as3(pred), _as3(ref)
     m = _mask(pred, ref, mask)
@@ -128,7 +136,7 @@ def mpjpe_pa(pred, ref, mask=None):
     return float(np.concatenate(errs).mean() * 1000.0) if errs else None
 
 
-def mpjpe_2d(pred_px, ref_px, conf, weighted: bool = False):
+def mpjpe_2d(pred_px: np.ndarray, ref_px: np.ndarray, conf: np.ndarray, weighted: bool = False) -> float | None:
     """Mean 2D joint error (px) over keypoints with conf > 0 (weighted=True: confidence-weighted).
 
     pred_px, ref_px (T, J, 2) pixels; conf (T, J) in [0, 1] (0 = not detected or excluded).
@@ -144,7 +152,7 @@ def mpjpe_2d(pred_px, ref_px, conf, weighted: bool = False):
     return float(d[m].mean())
 
 
-def total_variation(x):
+def total_variation(x: np.ndarray) -> float | None:
     """TV = (1/T) Σ_t Σ_k |ẍ_{t+1} − ẍ_t| of (T, J, 3) positions (m), ẍ as second differences per
     frame, so the result is in metres (see the module docstring). Joints with a NaN in any of the
     four frames of a term drop out of that term. None for fewer than 4 frames.
@@ -157,13 +165,14 @@ def total_variation(x):
     return float(np.nansum(jerk, axis=1).mean())
 
 
-def foot_contacts(foot_low_points, contact_height_m: float = CONTACT_HEIGHT_M) -> np.ndarray:
+def foot_contacts(foot_low_points: np.ndarray, contact_height_m: float = CONTACT_HEIGHT_M) -> np.ndarray:
     """(T, F, P) bool: which of each foot's lowest points (T, F, P, 3; world, z up, m) touch z = 0."""
     z = _as3(foot_low_points)[..., 2]
     return np.isfinite(z) & (z <= contact_height_m)
 
 
-def foot_skate_pct(foot_low_points, contact_height_m: float = CONTACT_HEIGHT_M, move_m: float = SKATE_MOVE_M):
+def foot_skate_pct(foot_low_points: np.ndarray, contact_height_m: float = CONTACT_HEIGHT_M,
+                   move_m: float = SKATE_MOVE_M) -> float | None:
     """% of adjacent frame pairs in which some foot skates (module docstring).
 
     foot_low_points (T, F, P, 3): per frame and foot, P points on the foot's underside in the world
@@ -181,7 +190,7 @@ def foot_skate_pct(foot_low_points, contact_height_m: float = CONTACT_HEIGHT_M, 
     return float(100.0 * skating.any(-1).mean())
 
 
-def continuity_max_mm(qpos_steps, qvel_steps, dt_s: float):
+def continuity_max_mm(qpos_steps: np.ndarray | None, qvel_steps: np.ndarray | None, dt_s: float) -> float | None:
     """Largest |x_{k+1} - x_k - dt v_{k+1}| (mm) of the root over a stored rollout: qpos_steps (S, 71)
     and qvel_steps (S, 54) the states before each step (root position metres, world linear velocity
     m/s). MuJoCo's semi-implicit Euler moves the root by exactly dt v_{k+1}, so one continuous
@@ -190,7 +199,7 @@ def continuity_max_mm(qpos_steps, qvel_steps, dt_s: float):
     return None if gaps.size == 0 else float(1000.0 * gaps.max())
 
 
-def continuity_gaps_m(qpos_steps, qvel_steps, dt_s: float) -> np.ndarray:
+def continuity_gaps_m(qpos_steps: np.ndarray | None, qvel_steps: np.ndarray | None, dt_s: float) -> np.ndarray:
     """(S-1,) |x_{k+1} - x_k - dt v_{k+1}| (m) of the root at each step of a stored rollout (see
     continuity_max_mm)."""
     q = np.asarray(qpos_steps, np.float64)
@@ -200,7 +209,7 @@ def continuity_gaps_m(qpos_steps, qvel_steps, dt_s: float) -> np.ndarray:
     return np.linalg.norm(q[1:, :3] - q[:-1, :3] - float(dt_s) * v[1:, :3], axis=-1)
 
 
-def fell(root_z_m, kin_root_z_m, fps: float, drop_m: float = FALL_DROP_M, seconds: float = FALL_SECONDS) -> bool:
+def fell(root_z_m: np.ndarray, kin_root_z_m: np.ndarray, fps: float, drop_m: float = FALL_DROP_M, seconds: float = FALL_SECONDS) -> bool:
     """Whether the root (T,) stays more than drop_m below the kinematic root (T,) for >= seconds in a row."""
     low = (np.asarray(kin_root_z_m, np.float64) - np.asarray(root_z_m, np.float64)) > drop_m
     need = max(1, int(np.ceil(seconds * fps)))
@@ -212,7 +221,7 @@ def fell(root_z_m, kin_root_z_m, fps: float, drop_m: float = FALL_DROP_M, second
     return False
 
 
-def contact_share(contacts) -> float | None:
+def contact_share(contacts: np.ndarray) -> float | None:
     """% of frames with any foot in contact; contacts (T, F, P) or (T, F) bool."""
     c = np.asarray(contacts, bool)
     if c.shape[0] == 0:
@@ -220,7 +229,7 @@ def contact_share(contacts) -> float | None:
     return float(100.0 * c.reshape(c.shape[0], -1).any(-1).mean())
 
 
-def penetration_mm(lowest_z):
+def penetration_mm(lowest_z: np.ndarray) -> tuple[float | None, float | None]:
     """(mean, max) over frames of max(0, −z) in mm, lowest_z (T,) the lowest body surface point (m)."""
     z = _as3(lowest_z)
     z = z[np.isfinite(z)]
@@ -231,7 +240,7 @@ def penetration_mm(lowest_z):
 
 
 # ---------------------------------------------------------------- tracks and results
-def surface_low_points(shape, qpos_frames):
+def surface_low_points(shape: body_mod.BodyShape, qpos_frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Capsule end-sphere bottoms (endpoint z − radius) of every capsule.
 
     Returns (T, G, 2, 3) points in the world (m) and (G,) body index of each capsule. The lowest
@@ -244,7 +253,7 @@ def surface_low_points(shape, qpos_frames):
     return ends, np.asarray(shape.capsule_body)
 
 
-def foot_points(shape, qpos_frames) -> np.ndarray:
+def foot_points(shape: body_mod.BodyShape, qpos_frames: np.ndarray) -> np.ndarray:
     """(T, 2, P, 3) end-sphere bottoms of the left and right foot capsules (world, m)."""
     pts, cb = surface_low_points(shape, qpos_frames)
     feet = []
@@ -258,8 +267,9 @@ def _none_if_nan(v):
     return None if v is None or not np.isfinite(v) else float(v)
 
 
-def track_metrics(body, qpos_frames, landmarks_world, scene, estimates=None, reference=None,
-                  bad_frames=None) -> dict:
+def track_metrics(body: body_mod.BodyShape, qpos_frames: np.ndarray, landmarks_world: np.ndarray, scene: Scene,
+                  estimates: KinematicEstimates | None = None, reference: KinematicEstimates | None = None,
+                  bad_frames: np.ndarray | None = None) -> dict:
     """Metrics of one track (kinematic or physical) of T frames.
 
     body: BodyShape; qpos_frames (T, 71) world; landmarks_world (T, 22, 3) m; scene: Scene (its
@@ -310,7 +320,8 @@ def _check_frames(est, T: int, what: str) -> None:
                          f"pass the {what} of the clip that was reconstructed (same frames).", "keypoints_2d")
 
 
-def report(result, estimates=None, reference=None) -> dict:
+def report(result: ReconstructionResult, estimates: KinematicEstimates | None = None,
+           reference: KinematicEstimates | None = None) -> dict:
     """{"kinematics": {...}, "physics": {...}} metrics of a ReconstructionResult (see track_metrics).
 
     kinematics = the retargeted kinematic input (kin_qpos_frames / kin_landmarks_world), physics =
@@ -328,7 +339,8 @@ def report(result, estimates=None, reference=None) -> dict:
     }
 
 
-def estimates_metrics(est, reference=None, bad_frames=None) -> dict:
+def estimates_metrics(est: KinematicEstimates, reference: KinematicEstimates | None = None,
+                      bad_frames: np.ndarray | None = None) -> dict:
     """Errors of raw estimates (their own 3D landmarks, camera frame) before any fitting: tv and,
     with a reference, mpjpe_g, mpjpe, mpjpe_pa and mpjpe_2d (the estimates' 2D vs the reference's).
     Landmarks the estimates do not map drop out."""
@@ -354,7 +366,7 @@ TABLE_COLUMNS = (
 )
 
 
-def format_table(rep: dict, rows=("kinematics", "physics")) -> str:
+def format_table(rep: dict, rows: tuple[str, ...] = ("kinematics", "physics")) -> str:
     """Paper-style text table of a report (missing values as '–'); an "input" row comes first when
     the report has one."""
     rows = (("input",) if "input" in rep else ()) + tuple(rows)

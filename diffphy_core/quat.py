@@ -6,7 +6,14 @@ so gradients stay finite at the identity rotation.
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:
+    import jax
+    from jax.typing import ArrayLike
+    from numpy.typing import DTypeLike
 
 _EPS = 1e-12
 
@@ -19,12 +26,12 @@ def _xp(a):
     return np
 
 
-def safe_norm(v, axis=-1):
+def safe_norm(v: ArrayLike, axis: int | tuple[int, ...] = -1) -> np.ndarray | jax.Array:
     xp = _xp(v)
     return xp.sqrt(xp.sum(v * v, axis=axis) + _EPS)
 
 
-def mul(a, b):
+def mul(a: ArrayLike, b: ArrayLike) -> np.ndarray | jax.Array:
     """Hamilton product a ⊗ b (apply b first, then a)."""
     xp = _xp(a) if _xp(a) is not np else _xp(b)
     w1, x1, y1, z1 = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
@@ -40,23 +47,23 @@ def mul(a, b):
     )
 
 
-def conj(q):
+def conj(q: ArrayLike) -> np.ndarray | jax.Array:
     xp = _xp(q)
     return q * xp.asarray([1.0, -1.0, -1.0, -1.0], dtype=q.dtype)
 
 
-def normalize(q):
+def normalize(q: ArrayLike) -> np.ndarray | jax.Array:
     return q / safe_norm(q)[..., None]
 
 
-def exp(v):
+def exp(v: ArrayLike) -> np.ndarray | jax.Array:
     """Rotation vector (radians, (..., 3)) -> unit quaternion."""
     xp = _xp(v)
     th = safe_norm(v)
     return xp.concatenate([xp.cos(th / 2)[..., None], (xp.sin(th / 2) / th)[..., None] * v], -1)
 
 
-def log(q):
+def log(q: ArrayLike) -> np.ndarray | jax.Array:
     """Unit quaternion -> rotation vector of the shortest rotation (radians, (..., 3))."""
     xp = _xp(q)
     q = q * xp.where(q[..., :1] < 0, -1.0, 1.0)
@@ -65,7 +72,7 @@ def log(q):
     return (ang / s)[..., None] * q[..., 1:]
 
 
-def geodesic(q1, q2):
+def geodesic(q1: ArrayLike, q2: ArrayLike) -> np.ndarray | jax.Array:
     """Angle between two rotations in radians, in [0, pi]; smooth except at pi."""
     xp = _xp(q1) if _xp(q1) is not np else _xp(q2)
     r = mul(conj(q1), q2)
@@ -73,7 +80,7 @@ def geodesic(q1, q2):
     return 2 * xp.arctan2(s, xp.abs(r[..., 0]))
 
 
-def rotate(q, v):
+def rotate(q: ArrayLike, v: ArrayLike) -> np.ndarray | jax.Array:
     """Rotate vectors v (..., 3) by unit quaternions q (..., 4)."""
     xp = _xp(q) if _xp(q) is not np else _xp(v)
     w = q[..., :1]
@@ -82,7 +89,7 @@ def rotate(q, v):
     return v + w * t + xp.cross(u, t)
 
 
-def to_matrix(q):
+def to_matrix(q: ArrayLike) -> np.ndarray | jax.Array:
     """(..., 4) -> (..., 3, 3) rotation matrices."""
     xp = _xp(q)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
@@ -96,7 +103,7 @@ def to_matrix(q):
     )
 
 
-def from_matrix(m):
+def from_matrix(m: ArrayLike) -> np.ndarray:
     """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions with w >= 0 (numpy only)."""
     from scipy.spatial.transform import Rotation
 
@@ -107,13 +114,13 @@ def from_matrix(m):
     return q.reshape(m.shape[:-2] + (4,))
 
 
-def identity(shape=(), dtype=np.float64):
+def identity(shape: tuple[int, ...] = (), dtype: DTypeLike = np.float64) -> np.ndarray:
     q = np.zeros(tuple(shape) + (4,), dtype=dtype)
     q[..., 0] = 1.0
     return q
 
 
-def continuous(q):
+def continuous(q: ArrayLike) -> np.ndarray:
     """Flip signs along axis 0 so consecutive quaternions lie in the same hemisphere (numpy)."""
     q = np.array(q, dtype=np.float64, copy=True)
     for t in range(1, q.shape[0]):

@@ -10,12 +10,19 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from . import quat, skeleton
 from .body import BodyShape, body_spec
 from .scene import Scene
+
+if TYPE_CHECKING:
+    import jax
+    import mujoco
+    from jax.typing import ArrayLike
+    from mujoco import mjx
 
 logging.getLogger("mujoco").setLevel(logging.ERROR)
 
@@ -54,7 +61,7 @@ class SimOptions:
     solver_gradient: str = "implicit"
 
 
-def build_spec(body: BodyShape, scene: Scene, options: SimOptions):
+def build_spec(body: BodyShape, scene: Scene, options: SimOptions) -> mujoco.MjSpec:
     """MjSpec of body + ground plane (z = 0) + scene boxes, with options applied."""
     import mujoco
 
@@ -88,17 +95,17 @@ def build_spec(body: BodyShape, scene: Scene, options: SimOptions):
     return spec
 
 
-def build_model(body: BodyShape, scene: Scene, options: SimOptions = SimOptions()):
+def build_model(body: BodyShape, scene: Scene, options: SimOptions = SimOptions()) -> mujoco.MjModel:
     return build_spec(body, scene, options).compile()
 
 
-def pd_torque(joint_quats, target_rotvec, kp: float):
+def pd_torque(joint_quats: ArrayLike, target_rotvec: ArrayLike, kp: float) -> np.ndarray | jax.Array:
     """kp term of the PD controller, (..., 16, 4) x (..., 16, 3) -> (..., 48) N m in joint frames."""
     err = quat.log(quat.mul(quat.conj(joint_quats), quat.exp(target_rotvec)))
     return kp * err.reshape(err.shape[:-2] + (-1,))
 
 
-def interpolate_knots(knots, steps_per_knot: int):
+def interpolate_knots(knots: np.ndarray | jax.Array, steps_per_knot: int) -> np.ndarray | jax.Array:
     """Linear interpolation of per-frame control knots (K+1, ...) to per-step controls (K*n, ...).
 
     Step s uses the target at time s*dt, between knots s//n and s//n + 1 (numpy or JAX)."""
@@ -163,7 +170,8 @@ class MjxRollout:
         self._remat_every = options.remat_every if remat else 0
         self._jax = jax
 
-    def rollout(self, qpos0, qvel0, targets, mx=None):
+    def rollout(self, qpos0: jax.Array, qvel0: jax.Array, targets: jax.Array,
+                mx: mjx.Model | None = None) -> tuple[jax.Array, jax.Array]:
         """mx: the MJX model to simulate (a traced argument: any model of the same structure as
         this one's, in the options' dtype); default the model this rollout was built with."""
         import contextlib
@@ -249,7 +257,7 @@ def _scan_steps(step, state0, xs, remat_every: int):
 
 
 # ---------------------------------------------------------------- MuJoCo C replay + kinetics
-def contact_groups(model, scene: Scene) -> tuple[str, ...]:
+def contact_groups(model: mujoco.MjModel, scene: Scene) -> tuple[str, ...]:
     return ("l_foot", "r_foot", "body") + tuple(f"box:{b.name}" for b in scene.boxes)
 
 
@@ -266,7 +274,8 @@ def _geom_group(model, scene: Scene):
     return g
 
 
-def kinetics(model, scene: Scene, qpos: np.ndarray, qvel: np.ndarray, targets: np.ndarray, options: SimOptions):
+def kinetics(model: mujoco.MjModel, scene: Scene, qpos: np.ndarray, qvel: np.ndarray, targets: np.ndarray,
+             options: SimOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Joint torques and contact forces along a given trajectory, evaluated with MuJoCo C.
 
     qpos (S, 71), qvel (S, 54) are the states *before* each step and targets (S, 16, 3) the PD

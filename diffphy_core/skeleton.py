@@ -8,7 +8,12 @@ scales them per person.
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:
+    import jax
 
 #: bodies with a ball joint, in qpos order (joint i drives body JOINTS[i])
 JOINTS: tuple[str, ...] = (
@@ -24,7 +29,8 @@ ROOT = "pelvis"
 NQ = 7 + 4 * N_JOINTS
 
 
-def split_qpos(qpos):
+def split_qpos(qpos: np.ndarray | jax.Array,
+               ) -> tuple[np.ndarray | jax.Array, np.ndarray | jax.Array, np.ndarray | jax.Array]:
     """(..., 71) qpos -> root position (..., 3) m, root quaternion (..., 4), joint quaternions
     (..., 16, 4). Works on numpy and jax arrays (views / slices, no copy)."""
     return qpos[..., :3], qpos[..., 3:7], qpos[..., 7:].reshape(qpos.shape[:-1] + (N_JOINTS, 4))
@@ -181,7 +187,7 @@ def landmark_matrix(convention: str) -> tuple[np.ndarray, np.ndarray]:
     return W, W.sum(1) > 0
 
 
-def to_landmarks(keypoints: np.ndarray, confidence: np.ndarray, convention: str):
+def to_landmarks(keypoints: np.ndarray, confidence: np.ndarray, convention: str) -> tuple[np.ndarray, np.ndarray]:
     """Map (T, K, D) keypoints and (T, K) confidences of a convention onto our 22 landmarks.
 
     A landmark averaged from several keypoints takes the lowest of their confidences; NaN

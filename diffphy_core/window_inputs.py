@@ -85,12 +85,13 @@ class DecisionLayout:
         """x[init_slice]: the initial-state offsets (dq, dv), N_INIT."""
         return slice(self.n_knot, self.n_vars)
 
-    def knots(self, x):
+    def knots(self, x: np.ndarray | jax.Array) -> np.ndarray | jax.Array:
         """(F+1, 16, 3) rad, PD-target offsets at each frame (rotation vectors) from the kinematic
         joint rotations."""
         return x[self.knot_slice].reshape(self.frames + 1, skeleton.N_JOINTS, 3)
 
-    def initial_offsets(self, x, scale=1.0):
+    def initial_offsets(self, x: np.ndarray | jax.Array, scale: float | jax.Array = 1.0,
+                        ) -> tuple[np.ndarray | jax.Array, np.ndarray | jax.Array]:
         """(dq (54,), dv (54,)) of x, times scale (WindowArgs.free_init): dq = root position m,
         root rotation vector rad, joint rotation vectors rad (16 x 3); dv = qvel offsets."""
         xi = x[self.init_slice] * scale
