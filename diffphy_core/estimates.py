@@ -68,7 +68,7 @@ class KinematicEstimates:
         bad = np.zeros(self.n_frames, bool) if self.bad_frames is None else self.bad_frames.copy()
         return bad | (self.confidence_2d.max(1) <= 0)
 
-    def landmarks(self):
+    def landmarks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """3D landmarks (T, 22, 3) camera frame, 2D (T, 22, 2) px, confidences (T, 22)."""
         lm3, c3 = skeleton.to_landmarks(self.joints_3d, self.confidence_2d, self.convention)
         lm2, c2 = skeleton.to_landmarks(self.keypoints_2d, self.confidence_2d, self.convention)
@@ -104,7 +104,7 @@ class KinematicEstimates:
         return d
 
 
-def save(est: KinematicEstimates, path) -> None:
+def save(est: KinematicEstimates, path: Path | str) -> None:
     """Write atomically (temp file + rename) so a crash never leaves half a file."""
     path = Path(path)
     validate(est, path)
@@ -113,7 +113,7 @@ def save(est: KinematicEstimates, path) -> None:
     os.replace(tmp, path)
 
 
-def load(path, n_video_frames: int | None = None) -> KinematicEstimates:
+def load(path: Path | str, n_video_frames: int | None = None) -> KinematicEstimates:
     """Load and validate an estimates .npz. Raises InputError naming the field and the fix."""
     path = Path(path)
     if not path.exists():
@@ -159,7 +159,7 @@ def _float_array(raw, key, path):
     return a.astype(np.float64)
 
 
-def from_dict(raw: dict, path="<estimates>", n_video_frames: int | None = None) -> KinematicEstimates:
+def from_dict(raw: dict, path: Path | str = "<estimates>", n_video_frames: int | None = None) -> KinematicEstimates:
     missing = [k for k in REQUIRED if k not in raw]
     if missing:
         raise InputError(path, f"missing required key(s) {missing}; found {sorted(raw)}.",
@@ -196,7 +196,7 @@ def from_dict(raw: dict, path="<estimates>", n_video_frames: int | None = None) 
     return est
 
 
-def validate(est: KinematicEstimates, path="<estimates>", n_video_frames: int | None = None) -> None:
+def validate(est: KinematicEstimates, path: Path | str = "<estimates>", n_video_frames: int | None = None) -> None:
     """Check shapes, units and values; raise InputError with the field and the fix."""
     K = len(skeleton.CONVENTION_NAMES[est.convention])
     if not (np.isfinite(est.fps) and 1.0 <= est.fps <= 1000.0):

@@ -190,7 +190,7 @@ def foot_skate_pct(foot_low_points: np.ndarray, contact_height_m: float = CONTAC
     return float(100.0 * skating.any(-1).mean())
 
 
-def continuity_max_mm(qpos_steps: np.ndarray | None, qvel_steps: np.ndarray | None, dt_s: float) -> float | None:
+def continuity_max_mm(qpos_steps: np.ndarray, qvel_steps: np.ndarray, dt_s: float) -> float | None:
     """Largest |x_{k+1} - x_k - dt v_{k+1}| (mm) of the root over a stored rollout: qpos_steps (S, 71)
     and qvel_steps (S, 54) the states before each step (root position metres, world linear velocity
     m/s). MuJoCo's semi-implicit Euler moves the root by exactly dt v_{k+1}, so one continuous
@@ -199,7 +199,7 @@ def continuity_max_mm(qpos_steps: np.ndarray | None, qvel_steps: np.ndarray | No
     return None if gaps.size == 0 else float(1000.0 * gaps.max())
 
 
-def continuity_gaps_m(qpos_steps: np.ndarray | None, qvel_steps: np.ndarray | None, dt_s: float) -> np.ndarray:
+def continuity_gaps_m(qpos_steps: np.ndarray, qvel_steps: np.ndarray, dt_s: float) -> np.ndarray:
     """(S-1,) |x_{k+1} - x_k - dt v_{k+1}| (m) of the root at each step of a stored rollout (see
     continuity_max_mm)."""
     q = np.asarray(qpos_steps, np.float64)

@@ -13,7 +13,7 @@ batch costs about as much as one window (DESIGN.md: latency-bound), so this is W
 from __future__ import annotations
 
 import time
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
@@ -32,6 +32,11 @@ from .optimize import (
 )
 from .stitch import Stitcher
 from .window_inputs import WindowArgs
+
+if TYPE_CHECKING:
+    from .optimize import WindowObjective
+    from .pipeline import Setup
+    from .window_inputs import ModelConstants
 
 
 class JointObjective:
@@ -71,7 +76,7 @@ class JointObjective:
         (f, aux), g = self._vg(X, bargs, consts)
         return float(f), np.asarray(g), aux
 
-    def rows(self, X, bargs, consts):
+    def rows(self, X: np.ndarray, bargs: WindowArgs, consts: ModelConstants) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """M points of the whole clip at once: X (M, W, n) -> (f (M,), g (M, W, n), per-frame qpos
         (M, W, F+1, 71)), numpy. Compiles once per M (basin.batch_rows)."""
         import jax
@@ -86,7 +91,7 @@ class JointObjective:
         return np.asarray(f), np.asarray(g), np.asarray(qf)
 
 
-def joint_objective(obj, plan: WindowPlan) -> JointObjective:
+def joint_objective(obj: WindowObjective, plan: WindowPlan) -> JointObjective:
     """The compiled JointObjective of this window objective's kernel and window layout, kept on the
     kernel so that a second run (the studio's next press, another clip of the same length) does
     not compile again."""
@@ -97,7 +102,7 @@ def joint_objective(obj, plan: WindowPlan) -> JointObjective:
     return cache[key]
 
 
-def optimize_parallel(setup, settings: Settings, progress: Callable[[Progress], None] | None = None,
+def optimize_parallel(setup: Setup, settings: Settings, progress: Callable[[Progress], None] | None = None,
                       cancel: Callable[[], bool] | None = None) -> OptimizeResult:
     """All windows searched together (JointObjective), then replayed forward one after the other
     (module doc) and stitched as optimize.optimize stitches them; returns the same OptimizeResult.

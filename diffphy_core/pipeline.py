@@ -6,7 +6,7 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
@@ -17,6 +17,11 @@ from .estimates import KinematicEstimates
 from .optimize import Checkpoint, Progress, Settings, optimize, plan_windows, run_fingerprint
 from .result import ReconstructionResult
 from .scene import Scene
+
+if TYPE_CHECKING:
+    from pathlib import Path
+
+    from .optimize import WindowObjective
 
 
 @dataclasses.dataclass
@@ -194,7 +199,7 @@ def _settle_initial_height(setup: Setup) -> Setup:
 CONTINUITY_WARN_MM = 1.0
 
 
-def continuity_warning(result) -> str:
+def continuity_warning(result: ReconstructionResult) -> str:
     """One line about the largest jump of a result's stored steps (metrics.continuity_max_mm), or ""
     when it is CONTINUITY_WARN_MM or less: a jump is where soft joins re-anchored a window."""
     from .metrics import continuity_gaps_m
@@ -213,7 +218,8 @@ def continuity_warning(result) -> str:
 def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_mod.BodyShape | None = None,
                 settings: Settings | None = None, progress: Callable[[Progress], None] | None = None,
                 cancel: Callable[[], bool] | None = None, setup: Setup | None = None,
-                bad_frames: np.ndarray | None = None, objective=None, checkpoint_path=None,
+                bad_frames: np.ndarray | None = None, objective: WindowObjective | None = None,
+                checkpoint_path: Path | str | None = None,
                 resume: bool | str = False) -> ReconstructionResult:
     """Physics-based reconstruction of a clip (settings: the default preset unless given). Cancel
     keeps the best motion so far.

@@ -37,11 +37,18 @@ from __future__ import annotations
 
 import dataclasses
 import warnings as _warnings
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from . import skeleton
 from .errors import InputError
+
+if TYPE_CHECKING:
+    from pathlib import Path
+
+    from .estimates import KinematicEstimates
+    from .pipeline import Setup
 
 #: (a) a keypoint is off-image beyond this fraction of the image size past a border
 OFFSCREEN_MARGIN = 0.10
@@ -101,7 +108,7 @@ def frame_ranges(mask: np.ndarray) -> tuple[tuple[int, int], ...]:
     return tuple((int(a), int(b) - 1) for a, b in zip(edges[::2], edges[1::2]))
 
 
-def format_ranges(ranges, limit: int = 6) -> str:
+def format_ranges(ranges: tuple[tuple[int, int], ...], limit: int = 6) -> str:
     parts = [f"{a}" if a == b else f"{a}-{b}" for a, b in ranges[:limit]]
     more = f" and {len(ranges) - limit} more" if len(ranges) > limit else ""
     return ("frame " if len(ranges) == 1 and ranges[0][0] == ranges[0][1] else "frames ") + ", ".join(parts) + more
@@ -187,7 +194,7 @@ def _bone_ratios(lm3: np.ndarray) -> np.ndarray:
     return np.stack(cols, 1)
 
 
-def body_heights_m(est) -> tuple[np.ndarray, float]:
+def body_heights_m(est: KinematicEstimates) -> tuple[np.ndarray, float]:
     """((T,) per-frame body height from the long bones' 3D lengths (NaN where unseen), the clip's
     height, which is the one `body.body_from_estimates` builds without a given height; NaN if
     no long bone is seen)."""
@@ -280,7 +287,8 @@ def _jump_cuts(est, heights: np.ndarray, clip_height: float):
     return idx, cuts, test
 
 
-def jump_frames(est, heights: np.ndarray | None = None, clip_height: float | None = None):
+def jump_frames(est: KinematicEstimates, heights: np.ndarray | None = None, clip_height: float | None = None,
+                ) -> tuple[np.ndarray, list[tuple[int, int, str]]]:
     """(T,) frames to mark bad for jumps (check (c)), and [(first, last, reason)] per cut-away piece."""
     if heights is None or clip_height is None:
         heights, clip_height = body_heights_m(est)
@@ -330,7 +338,7 @@ def _check_jumps(est, path: str, heights, clip) -> tuple[list[PlausibilityWarnin
 
 
 # ---------------------------------------------------------------- entry points
-def check_estimates(est, path=None) -> list[PlausibilityWarning]:
+def check_estimates(est: KinematicEstimates, path: Path | str | None = None) -> list[PlausibilityWarning]:
     """Checks (a)-(c) (module docstring): raises InputError for estimates not worth a run, returns
     the warnings otherwise. Fast (NumPy over the frames, no IK)."""
     return _screen(est, path)[0]
@@ -345,7 +353,7 @@ def _screen(est, path=None):
     return out + w, bad
 
 
-def screened(est, path=None):
+def screened(est: KinematicEstimates, path: Path | str | None = None) -> KinematicEstimates:
     """`check_estimates`, then the estimates with check (c)'s frames added to bad_frames (the
     same object when there are none). pipeline.prepare runs its input through this."""
     _, bad = _screen(est, path)
@@ -355,7 +363,7 @@ def screened(est, path=None):
     return dataclasses.replace(est, bad_frames=prev | bad)
 
 
-def check_ground(setup, est=None, path=None) -> list[PlausibilityWarning]:
+def check_ground(setup: Setup, est: KinematicEstimates | None = None, path: Path | str | None = None) -> list[PlausibilityWarning]:
     """Check (d) on a prepared Setup: the feet's median lowest point vs the ground plane (z = 0)."""
     from . import metrics
 
@@ -384,7 +392,7 @@ def check_ground(setup, est=None, path=None) -> list[PlausibilityWarning]:
         "rotation until the feet stand on the grid), then reconstruct.")]
 
 
-def setup_warnings(est, setup, path=None) -> list[PlausibilityWarning]:
+def setup_warnings(est: KinematicEstimates, setup: Setup, path: Path | str | None = None) -> list[PlausibilityWarning]:
     """Every warning of checks (a)-(d) for a clip and its prepared Setup (the studio shows these).
     Raises InputError where check_estimates would."""
     return check_estimates(est, path) + check_ground(setup, est, path)

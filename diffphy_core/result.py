@@ -50,7 +50,7 @@ class ReconstructionResult:
     def n_frames(self) -> int:
         return int(self.qpos_frames.shape[0])
 
-    def save(self, path) -> None:
+    def save(self, path: Path | str) -> None:
         path = Path(path)
         d = {k: getattr(self, k) for k in (
             "kin_qpos_frames", "qpos_frames", "qpos_steps", "qvel_steps", "landmarks_world",
@@ -72,7 +72,7 @@ class ReconstructionResult:
                                "--out folder; the previous file there is unchanged.") from None
 
     @staticmethod
-    def load(path) -> "ReconstructionResult":
+    def load(path: Path | str) -> "ReconstructionResult":
         path = Path(path)
         try:
             with np.load(path, allow_pickle=False) as z:
@@ -97,7 +97,7 @@ class ReconstructionResult:
             settings=json.loads(str(r["settings_json"])),
             pd_targets_steps=r.get("pd_targets_steps", np.zeros((0, 16, 3))))
 
-    def track(self, source: str = "physics"):
+    def track(self, source: str = "physics") -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(root_pos (T,3), root_quat (T,4), joint_quats (T,16,4), landmarks (T,22,3)) of a source."""
         if source not in ("physics", "kinematics"):
             raise ValueError(f"source must be 'physics' or 'kinematics', not {source!r}")

@@ -22,13 +22,17 @@ import os
 import re
 import shutil
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from .atomic import write_atomic as _write_atomic
 from .errors import InputError
 from .scene import Box, Scene
+
+if TYPE_CHECKING:
+    from .estimates import KinematicEstimates
+    from .result import ReconstructionResult
 
 SESSION_FILE = "session.json"
 FORMAT_VERSION = 1
@@ -100,7 +104,8 @@ class Session:
 
     # ------------------------------------------------------------ create / open / save
     @staticmethod
-    def create(folder, estimates_path=None, video_path=None, reference_path=None) -> "Session":
+    def create(folder: Path | str, estimates_path: Path | str | None = None, video_path: Path | str | None = None,
+               reference_path: Path | str | None = None) -> "Session":
         """Start a project in `folder` (created if missing) with copies of the inputs (and of the
         clip's ground truth, when there is one)."""
         folder = Path(folder)
@@ -119,7 +124,7 @@ class Session:
         return s
 
     @staticmethod
-    def open(folder) -> "Session":
+    def open(folder: Path | str) -> "Session":
         """Restore a project written by `save` (edits, history, inputs, result)."""
         folder = Path(folder)
         path = folder / SESSION_FILE
@@ -142,7 +147,8 @@ class Session:
         return s
 
     @staticmethod
-    def open_or_create(folder, estimates_path=None, video_path=None, reference_path=None) -> "Session":
+    def open_or_create(folder: Path | str, estimates_path: Path | str | None = None,
+                       video_path: Path | str | None = None, reference_path: Path | str | None = None) -> "Session":
         folder = Path(folder)
         if (folder / SESSION_FILE).exists():
             return Session.open(folder)
@@ -219,7 +225,7 @@ class Session:
         _write_atomic(dst, content)
         return dst
 
-    def set_inputs(self, estimates_path=None, video_path=None) -> None:
+    def set_inputs(self, estimates_path: Path | str | None = None, video_path: Path | str | None = None) -> None:
         """Replace the inputs (already validated by the caller). Edits that refer to frames
         (bad frames), the result and the ground truth no longer apply, so they are cleared; history
         is cleared too."""
@@ -235,7 +241,7 @@ class Session:
         self._redo.clear()
         self._changed("inputs")
 
-    def set_reference(self, reference_path) -> None:
+    def set_reference(self, reference_path: Path | str | None) -> None:
         """Attach the clip's ground truth (a KinematicEstimates .npz of the same frames; the
         caller validates it) for the metrics' MPJPE rows; None detaches it."""
         self.reference_name = None if reference_path is None else self._copy_input(Path(reference_path))
@@ -299,7 +305,7 @@ class Session:
             cb(label)
 
     # convenience edits -------------------------------------------------------
-    def set_ground(self, world_from_camera) -> None:
+    def set_ground(self, world_from_camera: np.ndarray) -> None:
         T = np.asarray(world_from_camera, np.float64)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise InputError(None, "the ground transform must be a finite 4x4 matrix.", "enter finite numbers.",
@@ -358,7 +364,7 @@ class Session:
         self.edit("settings", lambda e: e.settings.update(overrides))
 
     # ------------------------------------------------------------ derived
-    def scene(self, estimated_world_from_camera=None) -> Scene:
+    def scene(self, estimated_world_from_camera: np.ndarray | None = None) -> Scene:
         """The scene for the pipeline: the user's ground if set, else the given estimate."""
         T = self.edits.world_from_camera
         if T is None:
@@ -371,7 +377,7 @@ class Session:
         m[f] = True
         return m
 
-    def load_estimates(self):
+    def load_estimates(self) -> KinematicEstimates:
         """The estimates with the user's bad frames merged into `bad_frames`."""
         from . import estimates
 
@@ -382,7 +388,7 @@ class Session:
         est.bad_frames = user if est.bad_frames is None else (est.bad_frames | user)
         return est
 
-    def set_result(self, result) -> Path:
+    def set_result(self, result: ReconstructionResult) -> Path:
         """Save a ReconstructionResult into results/ and remember it."""
         rel = "results/result.npz"
         p = self._inside(rel)
@@ -392,14 +398,14 @@ class Session:
         self._changed("result")
         return p
 
-    def load_reference(self):
+    def load_reference(self) -> KinematicEstimates | None:
         """The clip's ground truth (KinematicEstimates), or None when the project has none."""
         from . import estimates
 
         p = self.reference_path
         return None if p is None or not p.exists() else estimates.load(p)
 
-    def load_result(self):
+    def load_result(self) -> ReconstructionResult | None:
         from .result import ReconstructionResult
 
         p = self.result_path

@@ -17,7 +17,13 @@ from typing import TYPE_CHECKING, Iterable
 import numpy as np
 
 if TYPE_CHECKING:
+    from pathlib import Path
+
+    import jax
+    import mujoco
+
     from .optimize import WindowPlan
+    from .sim import SimOptions
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,7 +67,7 @@ class Checkpoint:
     join_jumps_m: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))  # per finished window
     last_x: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))  # the last window's best point
 
-    def save(self, path) -> None:
+    def save(self, path: Path | str) -> None:
         """Write-then-rename, so a kill mid-write leaves the previous checkpoint intact."""
         import io
 
@@ -72,7 +78,7 @@ class Checkpoint:
         write_atomic(path, buf.getvalue())
 
     @staticmethod
-    def load(path) -> "Checkpoint":
+    def load(path: Path | str) -> "Checkpoint":
         from .errors import InputError
 
         try:
@@ -128,7 +134,7 @@ class Stitcher:
             cur[start: start + self.plan.frames + 1] = frames
         return cur
 
-    def keep(self, start: int, stop: int, aux, joined: bool = False) -> None:
+    def keep(self, start: int, stop: int, aux: tuple[np.ndarray | jax.Array | dict, ...], joined: bool = False) -> None:
         """Keep frames [start, stop] of the window starting at `start` from its rollout aux, and
         the steps between them. joined: the window's initial state was free to leave its
         predecessor's state at `start` (a soft join): record how far its root moved (else 0)."""
@@ -148,7 +154,8 @@ class Stitcher:
                           np.concatenate(self.step_q), np.concatenate(self.step_v), np.concatenate(self.step_u),
                           np.asarray(self.history), np.asarray(self.jumps), np.array(last_x, copy=True))
 
-    def result(self, options, model, cancelled: bool, nonfinite: bool = False) -> OptimizeResult:
+    def result(self, options: SimOptions, model: mujoco.MjModel, cancelled: bool,
+               nonfinite: bool = False) -> OptimizeResult:
         have = bool(self.step_q)
         return OptimizeResult(
             plan=self.plan, options=options, model=model, qpos_frames=self.qpos_frames,
