@@ -17,7 +17,7 @@ COMMANDS = [
 ]
 
 
-def register_plugins(group: str, sub) -> None:
+def register_plugins(group: str, sub: argparse._SubParsersAction) -> None:
     """Sub-commands other installed packages add (entry points of `group`, each a register(sub)):
     the studio adds `diffphy studio` and `diffphy bench studio` this way, so the core never
     imports the app. One that fails to import (its package half installed) is left out."""
@@ -40,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     import scipy.linalg  # noqa: F401  (loads SciPy's OpenBLAS, so that limit() reaches it too)
 

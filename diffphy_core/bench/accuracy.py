@@ -12,6 +12,7 @@ Also holds the helpers the pose2sim benchmark shares: settings flags, machine st
 """
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import importlib
 import os
@@ -19,18 +20,24 @@ import platform
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .. import metrics
 from ..errors import DiffPhyError, InputError
 
+if TYPE_CHECKING:
+    from ..estimates import KinematicEstimates
+    from ..optimize import Settings
+    from ..scene import Scene
+
 #: estimates are made at a video's frame rate, whatever the mocap's
 VIDEO_FPS = 30.0
 
 
 # ---------------------------------------------------------------- shared helpers
-def add_settings_args(p) -> None:
+def add_settings_args(p: argparse.ArgumentParser) -> None:
     """Reconstruction settings of a benchmark (commands/settings_args: the same flags as
     `diffphy reconstruct`), plus the benches' output flags."""
     from ..commands import settings_args
@@ -53,7 +60,7 @@ def _require(module: str, why: str):
         raise
 
 
-def make_settings(args):
+def make_settings(args: argparse.Namespace) -> Settings:
     _require("diffphy_core.optimize", "the benchmark")
     from ..commands import settings_args
 
@@ -82,8 +89,9 @@ def machine_string() -> str:
     return ", ".join(parts)
 
 
-def reconstruct_and_score(est, settings, estimates_2d, reference, quiet: bool = False,
-                          kinematics_only: bool = False, result_path=None):
+def reconstruct_and_score(est: KinematicEstimates, settings: Settings, estimates_2d: KinematicEstimates | None,
+                          reference: KinematicEstimates | None, quiet: bool = False, kinematics_only: bool = False,
+                          result_path: Path | str | None = None) -> tuple[dict, Scene, float]:
     """Run the lead's pipeline on est and score it: (report, scene, seconds).
 
     kinematics_only stops after pipeline.prepare (body, ground, retargeting: no physics), for quick
@@ -128,7 +136,7 @@ def up_angle_deg(world_from_camera: np.ndarray, true_up_in_camera: np.ndarray) -
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def write_and_print(out: dict, json_path, title: str) -> None:
+def write_and_print(out: dict, json_path: Path | str | None, title: str) -> None:
     from ..commands.evaluate import write_json
 
     print(title)
@@ -158,7 +166,7 @@ def resample_landmarks(landmarks: np.ndarray, fps: float, start_s: float, second
     return landmarks[i0] * (1 - u) + landmarks[i0 + 1] * u
 
 
-def mocap_estimates(path, start_s: float, seconds: float):
+def mocap_estimates(path: Path | str, start_s: float, seconds: float) -> tuple[KinematicEstimates, np.ndarray]:
     """(clean estimates in the virtual camera, its world_from_camera) of a BVH clip at VIDEO_FPS."""
     bvh = _require("diffphy_core.importers.bvh", "the accuracy benchmark")
     motion = bvh.load_bvh(path)
@@ -168,14 +176,15 @@ def mocap_estimates(path, start_s: float, seconds: float):
     return est, np.asarray(world_from_camera, np.float64)
 
 
-def corrupt(clean, seed: int, world_from_camera: np.ndarray):
+def corrupt(clean: KinematicEstimates, seed: int, world_from_camera: np.ndarray) -> KinematicEstimates:
     """synth.error_model.corrupt with its default error model, in the mocap's world (its floor and up axis)."""
     error_model = _require("diffphy_core.synth.error_model", "the noisy protocol")
     return error_model.corrupt(clean, np.random.default_rng(seed), error_model.ErrorParams(),
                                world_from_camera=world_from_camera)
 
 
-def make_inputs(mocap: Path, protocol: str, seconds: float, start_s: float, seed: int):
+def make_inputs(mocap: Path, protocol: str, seconds: float, start_s: float, seed: int,
+                ) -> tuple[KinematicEstimates, KinematicEstimates, np.ndarray]:
     """(input estimates, clean reference estimates, the mocap's world_from_camera) of a protocol."""
     if protocol not in ("clean", "noisy"):
         raise InputError("<command line>", f"unknown protocol {protocol!r}.", "use clean or noisy.", "protocol")
@@ -184,8 +193,8 @@ def make_inputs(mocap: Path, protocol: str, seconds: float, start_s: float, seed
     return est, clean, world_from_camera
 
 
-def run_accuracy(mocap: Path, protocol: str, seconds: float, start_s: float, settings, quiet: bool = False,
-                 kinematics_only: bool = False, result_path=None) -> dict:
+def run_accuracy(mocap: Path, protocol: str, seconds: float, start_s: float, settings: Settings, quiet: bool = False,
+                 kinematics_only: bool = False, result_path: Path | str | None = None) -> dict:
     t0 = time.perf_counter()
     est, clean, world_from_camera = make_inputs(mocap, protocol, seconds, start_s, settings.seed)
     rep, scene, rec_s = reconstruct_and_score(est, settings, clean, clean, quiet, kinematics_only, result_path)
@@ -202,7 +211,7 @@ def run_accuracy(mocap: Path, protocol: str, seconds: float, start_s: float, set
     }
 
 
-def register(bsub) -> None:
+def register(bsub: argparse._SubParsersAction) -> None:
     p = bsub.add_parser("accuracy", help="accuracy on motion capture seen by a virtual camera (clean or noisy input)")
     p.add_argument("--mocap", type=Path, required=True, help="BVH motion capture file")
     p.add_argument("--protocol", choices=("clean", "noisy"), default="clean",
@@ -215,7 +224,7 @@ def register(bsub) -> None:
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     settings = make_settings(args)
     out = run_accuracy(args.mocap, args.protocol, args.seconds, args.start_s, settings, args.quiet,
                        args.kinematics_only, args.result)

@@ -17,9 +17,11 @@ reference_floor_tilt_deg: tilt of a plane through the lowest triangulated foot k
 """
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -34,6 +36,9 @@ from .accuracy import (
     up_angle_deg,
     write_and_print,
 )
+
+if TYPE_CHECKING:
+    from ..optimize import Settings
 
 CALIB = "video/pose2sim_singleperson_Calib.qca.txt"
 KEYPOINTS = "keypoints/pose2sim_singleperson_{cam}_mediapipe_pose.npz"
@@ -73,7 +78,7 @@ def view_estimates(data_dir: Path, cams: dict, run_mediapipe: bool = False, quie
 
 
 def reference_estimates(points_w: np.ndarray, n_views: np.ndarray, cam: triangulate.CalibratedCamera,
-                        fps: float, image_size) -> KinematicEstimates:
+                        fps: float, image_size: tuple[int, int]) -> KinematicEstimates:
     """Triangulated BlazePose points (T, 33, 3) world -> 'blazepose33' estimates in cam's frame.
 
     Points seen by fewer than 2 views are NaN with confidence 0; the 2D are the reference's own
@@ -108,9 +113,9 @@ def ground_height_m(world_from_camera: np.ndarray, cam: triangulate.CalibratedCa
     return float(cam.center_m[2] - np.asarray(world_from_camera)[2, 3])
 
 
-def run_pose2sim(data_dir: Path, camera_name: str, settings, frames: tuple[int, int] | None = None,
+def run_pose2sim(data_dir: Path, camera_name: str, settings: Settings, frames: tuple[int, int] | None = None,
                  run_mediapipe: bool = False, quiet: bool = False, kinematics_only: bool = False,
-                 result_path=None) -> dict:
+                 result_path: Path | str | None = None) -> dict:
     t0 = time.perf_counter()
     data_dir = Path(data_dir)
     cams = triangulate.load_qca(data_dir / CALIB)
@@ -162,7 +167,7 @@ def _m(v) -> str:
     return "–" if v is None else f"{v:.3f} m"
 
 
-def register(bsub) -> None:
+def register(bsub: argparse._SubParsersAction) -> None:
     p = bsub.add_parser("pose2sim", help="monocular reconstruction vs a 4-view triangulated pseudo ground truth")
     p.add_argument("data_dir", type=Path, nargs="?", default=None, help="folder with video/ and keypoints/ (default ../shared/data)")
     p.add_argument("--camera", default="cam01", help="the camera whose keypoints are the monocular input")
@@ -172,7 +177,7 @@ def register(bsub) -> None:
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     settings = make_settings(args)
     data_dir = args.data_dir if args.data_dir is not None else default_data_dir()
     out = run_pose2sim(data_dir, args.camera, settings, _frames(args.frames), args.run_mediapipe, args.quiet,

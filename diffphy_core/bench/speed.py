@@ -7,13 +7,21 @@ compile times and peak memory. Ratios to the paper's 5 s per loss + gradient and
 """
 from __future__ import annotations
 
+import argparse
 import json
 import resource
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING, Callable, Iterable, Sequence
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from ..optimize import WindowPlan
+    from ..pipeline import Setup
+    from ..sim import SimOptions
+    from ..window_inputs import WindowArgs
 
 PAPER_LOSS_GRAD_S = 5.0
 
@@ -60,10 +68,12 @@ def _timed(fn, repeats: int) -> tuple[float, float]:
     return float(np.median(wall)), float(np.median(cpu))
 
 
-def run_speed(window_steps: int = 960, sim_dt_s: float = 0.001, batches=(1, 8, 64, 256), repeats: int = 3,
-              demo_seconds: float = 2.0, max_batch_s: float = 120.0, log=print, contact: str = "all",
+def run_speed(window_steps: int = 960, sim_dt_s: float = 0.001, batches: Sequence[int] = (1, 8, 64, 256),
+              repeats: int = 3,
+              demo_seconds: float = 2.0, max_batch_s: float = 120.0, log: Callable[[str], None] = print,
+              contact: str = "all",
               solver_iterations: int | None = None, single: bool = True, sim_overrides: dict | None = None,
-              step_accuracy_dts=()) -> dict:
+              step_accuracy_dts: Iterable[float] = ()) -> dict:
     """single=False skips the C floor, MJX forward and one-window timings (batched throughput only).
     solver_iterations None: the Settings default.
 
@@ -209,7 +219,8 @@ def _batched(obj, args, out, batches, repeats, max_batch_s, log) -> dict:
     return out
 
 
-def step_size_accuracy(setup, plan, args, options, dts_s, log=print) -> dict:
+def step_size_accuracy(setup: Setup, plan: WindowPlan, args: WindowArgs, options: SimOptions, dts_s: Iterable[float],
+                       log: Callable[[str], None] = print) -> dict:
     """Tracking accuracy of coarser steps: the window's kinematic PD targets (knots at the frames,
     interpolated to the steps) rolled out from the same state at each step size, against the
     rollout at the plan's own step. Returns dt (ms, as a string) -> max root position error (m)
@@ -245,13 +256,13 @@ def step_size_accuracy(setup, plan, args, options, dts_s, log=print) -> dict:
     return out
 
 
-def dataclasses_asdict(options) -> dict:
+def dataclasses_asdict(options: SimOptions) -> dict:
     import dataclasses
 
     return dataclasses.asdict(options)
 
 
-def register(bsub) -> None:
+def register(bsub: argparse._SubParsersAction) -> None:
     p = bsub.add_parser("speed", help="MuJoCo C floor, MJX forward, loss+gradient, batched throughput")
     p.add_argument("--window-steps", type=int, default=960)
     p.add_argument("--sim-dt", type=float, default=0.001, help="simulation step, seconds")
@@ -277,7 +288,7 @@ def register(bsub) -> None:
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     batches = tuple(int(b) for b in args.batches.split(",") if b)
     over = dict(LEAN) if args.lean else {}
     for k in ("dtype", "remat_every", "max_contacts", "ls_iterations", "solver_loop", "solver_gradient"):

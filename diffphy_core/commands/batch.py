@@ -1,12 +1,13 @@
 """`diffphy batch INPUT_DIR_OR_LIST --out DIR [--workers N] [--address RAY_ADDRESS] [settings flags]`"""
 from __future__ import annotations
 
+import argparse
 import sys
 
 from . import settings_args
 
 
-def register(sub) -> None:
+def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "batch", help="reconstruct every clip of a folder or list (result.npz + metrics.json each, summary.csv)",
         description="Reconstruct many clips with one set of settings. A clip is an estimates .npz; its video "
@@ -31,7 +32,7 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     from .. import batch
     from ..errors import InputError
 

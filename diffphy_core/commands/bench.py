@@ -3,12 +3,13 @@ other packages add theirs through the `diffphy.bench` entry point (the studio's 
 app/stream_bench.py), so the core never imports the app."""
 from __future__ import annotations
 
+import argparse
 import importlib
 
 BENCHES = ("speed", "accuracy", "pose2sim")
 
 
-def register(sub) -> None:
+def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="benchmarks (speed, accuracy, pose2sim, studio); JSON out, table on stdout")
     bsub = p.add_subparsers(dest="bench", required=True)
     for name in BENCHES:

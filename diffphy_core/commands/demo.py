@@ -1,12 +1,13 @@
 """`diffphy demo --out DIR [--seed S] [--seconds S]`: write a synthetic clip with known ground truth."""
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 from ..errors import InputError
 
 
-def register(sub) -> None:
+def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "demo", help="write a synthetic demo: video.mp4, estimates.npz (with estimator-like errors), ground_truth.npz",
         description="Render a procedural motion (squat, weight shift, side step, wave) of the capsule body "
@@ -22,7 +23,7 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     from .. import synth
 
     if args.out.exists() and not args.out.is_dir():

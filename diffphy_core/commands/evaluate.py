@@ -6,6 +6,7 @@ with the estimates, against their 2D keypoints. Prints a table, writes the metri
 """
 from __future__ import annotations
 
+import argparse
 import json
 import os
 from pathlib import Path
@@ -16,7 +17,7 @@ from ..errors import InputError
 from ..result import ReconstructionResult
 
 
-def register(sub) -> None:
+def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="metrics of a reconstruction (MPJPE-G/MPJPE/PA/2d, TV, foot skate, penetration)")
     p.add_argument("result", type=Path, help="result.npz written by `diffphy reconstruct`")
     p.add_argument("--reference", type=Path, default=None,
@@ -48,7 +49,7 @@ def _load_matching(path: Path | None, n_frames: int):
     return est
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     res = ReconstructionResult.load(args.result)
     ref = _load_matching(args.reference, res.n_frames)
     est = _load_matching(args.estimates, res.n_frames)

@@ -5,6 +5,7 @@ viewer, Blender), MJCF + qpos (MuJoCo), npz + CSV (analysis). Prints the files w
 """
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 from ..errors import InputError
@@ -13,7 +14,7 @@ from ..export.frames import check_fps, output_times
 from ..result import ReconstructionResult
 
 
-def register(sub) -> None:
+def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("export", help="write a result as BVH, GLB (glTF), MJCF + qpos, or npz + CSV")
     p.add_argument("result", type=Path, help="result.npz written by `diffphy reconstruct`")
     p.add_argument("--format", choices=sorted(EXPORTERS), default=None,
@@ -43,7 +44,7 @@ def resolve_format(fmt: str | None, out: Path) -> tuple[str, Path]:
     return fmt, out
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     fmt, out = resolve_format(args.format, Path(args.out))
     fps = check_fps(args.fps, "--fps")
     res = ReconstructionResult.load(args.result)

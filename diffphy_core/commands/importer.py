@@ -1,6 +1,7 @@
 """`diffphy import FORMAT INPUT --out est.npz` and `diffphy estimate VIDEO --out est.npz`."""
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 
@@ -52,7 +53,7 @@ def _add_common(p, video_only=False):
                                                     "recognised (CMU, Mixamo, SFU, Truebones, Bandai, Rokoko, Xsens, Biped are)")
 
 
-def register(sub) -> None:
+def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("import", help="convert an estimator's output (or a video, or BVH mocap) to estimates .npz",
                        description="Formats: " + "; ".join(f"{k}: {v}" for k, v in registry.FORMATS.items()))
     p.add_argument("format", choices=list(registry.FORMATS))
@@ -91,11 +92,11 @@ def _convert(fmt, inputs, args) -> int:
     return 0
 
 
-def run_import(args) -> int:
+def run_import(args: argparse.Namespace) -> int:
     return _convert(args.format, args.inputs, args)
 
 
-def run_estimate(args) -> int:
+def run_estimate(args: argparse.Namespace) -> int:
     from ..errors import InputError
     from ..importers import mediapipe_env, mediapipe_video
 

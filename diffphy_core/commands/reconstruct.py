@@ -1,6 +1,7 @@
 """`diffphy reconstruct ESTIMATES.npz [--video V] [--out DIR] [--reference GT.npz] ...`"""
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 import time
@@ -9,7 +10,7 @@ from pathlib import Path
 from . import settings_args
 
 
-def register(sub) -> None:
+def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("reconstruct", help="physics-based reconstruction of a clip (writes result.npz + metrics.json)")
     p.add_argument("estimates", help="KinematicEstimates .npz (see `diffphy import`)")
     p.add_argument("--video", help="the clip's video (checks the frame count)")
@@ -47,7 +48,7 @@ class TerminalProgress:
         stream.flush()
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     from .. import estimates as est_mod
     from .. import metrics, pipeline, plausibility
     from ..body import body_from_estimates

@@ -2,9 +2,14 @@
 a preset (optimize.PRESETS, default optimize.DEFAULT_PRESET) with any field overridden."""
 from __future__ import annotations
 
+import argparse
 import dataclasses
+from typing import TYPE_CHECKING
 
 from ..errors import InputError
+
+if TYPE_CHECKING:
+    from ..optimize import Settings
 
 #: flag -> Settings field, for the numeric overrides that must be positive
 POSITIVE = {"window_steps": "window-steps", "basin_steps": "basin-steps", "iterations": "iterations",
@@ -17,7 +22,7 @@ WEIGHTS = {"w_root": "w-root", "w_joint": "w-joint", "w_image": "w-image", "w_li
            "w_root_vel": "w-root-vel", "w_landmark": "w-landmark"}
 
 
-def add(p) -> None:
+def add(p: argparse.ArgumentParser) -> None:
     from ..optimize import DEFAULT_PRESET, PRESETS
 
     paper = PRESETS["paper"]
@@ -69,7 +74,7 @@ def add(p) -> None:
                    help="deepest contact points the simulation keeps per step (0: all)")
 
 
-def settings_from(args):
+def settings_from(args: argparse.Namespace) -> Settings:
     """optimize.Settings from parsed arguments; a non-positive number is refused naming its flag."""
     from ..optimize import PRESETS
 

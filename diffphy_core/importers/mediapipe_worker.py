@@ -26,7 +26,7 @@ def emit(*words) -> None:
     print(*words, flush=True)
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser()
     p.add_argument("video")
     p.add_argument("out")
