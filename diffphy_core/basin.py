@@ -12,11 +12,14 @@ basin_steps = K takes one round.
 from __future__ import annotations
 
 import math
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from .bfgs import bfgs_batched
+
+if TYPE_CHECKING:
+    from .optimize import Settings
 
 
 def metropolis_accept(f_new: float, f_cur: float, temperature: float, rng: np.random.Generator) -> bool:
@@ -28,7 +31,7 @@ def metropolis_accept(f_new: float, f_cur: float, temperature: float, rng: np.ra
     return bool(rng.random() < math.exp(-(f_new - f_cur) / T_b))
 
 
-def batching(settings) -> tuple[int, int]:
+def batching(settings: Settings) -> tuple[int, int]:
     """(candidates per round, trial step lengths per call) of these settings, 0 ("auto") decided for
     the default JAX backend: on a GPU all basins in one round and 2 trials (4 s of Bandai walk on
     an H100: 56.8 s against 66.1 s one at a time, same accuracy; README, GPU), on a CPU 1 and 1."""
@@ -40,15 +43,15 @@ def batching(settings) -> tuple[int, int]:
     return max(1, K), max(1, L)
 
 
-def batch_rows(settings) -> int:
+def batch_rows(settings: Settings) -> int:
     """Rows of the largest call a search of these settings makes: candidates x trial points."""
     K, L = batching(settings)
     return K * L
 
 
-def basin_hopping(evaluate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], x0: np.ndarray, settings,
+def basin_hopping(evaluate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], x0: np.ndarray, settings: Settings,
                   rng: np.random.Generator, perturb: Callable[[np.ndarray, np.random.Generator], np.ndarray],
-                  on_step: Callable[[int, int], None] | None = None):
+                  on_step: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, float]:
     """Run the rounds. evaluate(X (m, n)) -> (f (m,), g (m, n)), m <= batch_rows(settings);
     perturb(x, rng) -> a new start near x. on_step(first basin of the round, BFGS steps taken in
     the round over all its searches) follows every accepted step. Returns (x, f) of the basin

@@ -19,9 +19,13 @@ import sys
 import time
 import zipfile
 from pathlib import Path
+from typing import TYPE_CHECKING, TextIO
 
 from .atomic import write_atomic
 from .errors import DiffPhyError, InputError
+
+if TYPE_CHECKING:
+    from .optimize import Settings
 
 #: bumped when what a clip's run writes changes, so older results are not skipped as current
 FORMAT = 1
@@ -99,7 +103,7 @@ def _scan_dir(root: Path, exclude: Path | None) -> list[tuple[Path, Path]]:
     return found
 
 
-def find_clips(source, out_dir=None) -> list[Clip]:
+def find_clips(source: Path | str, out_dir: Path | str | None = None) -> list[Clip]:
     """Clips in a folder (every estimates .npz under it, recursively), a list file (one path per
     line: an estimates file or a folder; blank lines and # comments ignored; relative to the list's
     folder) or one .npz. Anything under out_dir is left out. Names are unique folder names."""
@@ -156,7 +160,7 @@ def _sha256(path: Path | None) -> str | None:
     return h.hexdigest()
 
 
-def fingerprint(clip: Clip, settings, n_video_frames: int | None) -> str:
+def fingerprint(clip: Clip, settings: Settings, n_video_frames: int | None) -> str:
     """What a clip's files depend on: the estimates' and reference's bytes, the video's frame count
     (all that reconstruct reads of it), the settings and the package version. Cheap: no prepare."""
     from . import __version__
@@ -547,8 +551,8 @@ class _RayBackend:
         self.ray.shutdown()
 
 
-def run_batch(source, out_dir, settings, workers: int | None = None, address: str | None = None,
-              stream=None, compile_turn: bool = True) -> list[dict]:
+def run_batch(source: Path | str, out_dir: Path | str, settings: Settings, workers: int | None = None,
+              address: str | None = None, stream: TextIO | None = None, compile_turn: bool = True) -> list[dict]:
     """Reconstruct every clip of source into out_dir/<clip>/ (result.npz, metrics.json, batch.json)
     and write out_dir/summary.csv + summary.json; returns the summary's rows. A KeyboardInterrupt
     cancels the running clips, writes the summary of what finished and is raised again.

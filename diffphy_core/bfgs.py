@@ -45,7 +45,7 @@ def direction(g: np.ndarray, S: list, Y: list, first_step: float) -> np.ndarray 
 def bfgs_batched(evaluate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], X0: np.ndarray, max_iter: int,
                  trials: int = 1, callback: Callable[[int, np.ndarray, float], None] | None = None,
                  first_step: float = 0.05, shrink: float = 0.3, max_tries: int = 6, c1: float = 1e-4,
-                 max_evals_without_step: int = 0):
+                 max_evals_without_step: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """K BFGS searches from the rows of X0 (K, n).
 
     evaluate(X (m, n)) -> (f (m,), g (m, n)) for any 1 <= m <= K * trials rows. The first step
@@ -139,7 +139,7 @@ def bfgs_batched(evaluate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
 def bfgs_armijo(fun: Callable[[np.ndarray], tuple[float, np.ndarray]], x0: np.ndarray, max_iter: int,
-                callback: Callable[[np.ndarray], None] | None = None, **kw):
+                callback: Callable[[np.ndarray], None] | None = None, **kw) -> tuple[np.ndarray, float]:
     """One search of `bfgs_batched` over fun(x) -> (f, g). Returns (x, f)."""
     def evaluate(X):
         out = [fun(x) for x in X]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+from typing import Mapping
 
 #: the setter's name in a system OpenBLAS, its 64-bit-integer build, and the scipy-openblas wheels'
 SETTERS = ("openblas_set_num_threads", "openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
@@ -28,7 +29,7 @@ def loaded_openblas() -> list[str]:
     return sorted(p for p in paths if "openblas" in os.path.basename(p).lower())
 
 
-def limit(n: int = 1, environ=os.environ) -> list[str]:
+def limit(n: int = 1, environ: Mapping[str, str] = os.environ) -> list[str]:
     """Set n threads in every loaded OpenBLAS unless the environment chose a count; returns the
     libraries changed. Libraries loaded later keep their default."""
     if any(environ.get(k) for k in ENV):

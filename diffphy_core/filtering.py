@@ -31,10 +31,14 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .errors import InputError
+
+if TYPE_CHECKING:
+    from .estimates import KinematicEstimates
 
 #: defaults; see the module docstring for why
 SAVGOL_WINDOW_S = 0.3
@@ -85,8 +89,8 @@ def _one_euro_pass(x, ok, dt_s, min_cutoff_hz, beta, d_cutoff_hz):
     return out
 
 
-def one_euro(x, fps: float, min_cutoff_hz: float = MIN_CUTOFF_HZ, beta: float = BETA_HZ_PER_M_S,
-             d_cutoff_hz: float = D_CUTOFF_HZ, weights=None, zero_lag: bool = True) -> np.ndarray:
+def one_euro(x: np.ndarray, fps: float, min_cutoff_hz: float = MIN_CUTOFF_HZ, beta: float = BETA_HZ_PER_M_S,
+             d_cutoff_hz: float = D_CUTOFF_HZ, weights: np.ndarray | None = None, zero_lag: bool = True) -> np.ndarray:
     """One-Euro filter of points x (T, ..., D) (D coordinates per point, e.g. 3 for metres, 2 for
     pixels) sampled at fps; beta is in Hz per (unit of x per second).
 
@@ -116,7 +120,8 @@ def one_euro(x, fps: float, min_cutoff_hz: float = MIN_CUTOFF_HZ, beta: float = 
     return fwd.reshape(shape)
 
 
-def savgol(x, fps: float, window_s: float = SAVGOL_WINDOW_S, order: int = SAVGOL_ORDER, weights=None) -> np.ndarray:
+def savgol(x: np.ndarray, fps: float, window_s: float = SAVGOL_WINDOW_S, order: int = SAVGOL_ORDER,
+           weights: np.ndarray | None = None) -> np.ndarray:
     """Weighted Savitzky-Golay smoothing of x (T, ...) sampled at fps.
 
     Each ok sample (finite, weight > 0) becomes the value at its own time of the polynomial of
@@ -162,7 +167,8 @@ def savgol(x, fps: float, window_s: float = SAVGOL_WINDOW_S, order: int = SAVGOL
     return out.reshape(x.shape)
 
 
-def outliers(x, fps: float, window_s: float = OUTLIER_WINDOW_S, threshold: float = OUTLIER_THRESHOLD, weights=None) -> np.ndarray:
+def outliers(x: np.ndarray, fps: float, window_s: float = OUTLIER_WINDOW_S, threshold: float = OUTLIER_THRESHOLD,
+             weights: np.ndarray | None = None) -> np.ndarray:
     """(T, ...) bool: samples of points x (T, ..., D) far from their neighbours' median (Hampel's
     identifier on the point's distance to the per-axis median over +-window_s / 2, in units of
     that distance's robust spread over the whole clip, 1.4826 x its median). Estimators swap left
@@ -182,7 +188,8 @@ def outliers(x, fps: float, window_s: float = OUTLIER_WINDOW_S, threshold: float
     return (ok & (dev > threshold * np.nan_to_num(scale))).reshape(x.shape[:-1])
 
 
-def filter_estimates(est, method: str = "savgol", outlier_threshold: float = OUTLIER_THRESHOLD, **kw):
+def filter_estimates(est: KinematicEstimates, method: str = "savgol", outlier_threshold: float = OUTLIER_THRESHOLD,
+                     **kw) -> KinematicEstimates:
     """A copy of KinematicEstimates est whose joints_3d and keypoints_2d are filtered over time.
 
     method "savgol" (kw: window_s, order) or "one_euro" (kw: min_cutoff_hz, beta, d_cutoff_hz);

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import MutableMapping
 
 #: XLA flags this package sets unless XLA_FLAGS already names them. XLA:CPU's fusion emitters (the
 #: default codegen in jax 0.10) compiled the default window's loss + gradient in 62 s against 40 s
@@ -24,7 +25,7 @@ def _jaxlib_version() -> str:
         return ""
 
 
-def apply_xla_flags(environ=os.environ) -> str:
+def apply_xla_flags(environ: MutableMapping[str, str] = os.environ) -> str:
     """Add DEFAULT_XLA_FLAGS to environ["XLA_FLAGS"], keeping any flag the user set; returns it.
 
     XLA reads the variable when JAX creates its first backend, so this runs when diffphy_core is

@@ -7,7 +7,7 @@ are sorted by mean depth, so two crossing capsules may overlap in the wrong orde
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Iterator
+from typing import Iterable, Iterator
 
 import numpy as np
 
@@ -124,7 +124,7 @@ def capsule_colors(shape: body_mod.BodyShape) -> np.ndarray:
     return np.array(cols, np.float64)
 
 
-def render_frame(bg: np.ndarray, shape: body_mod.BodyShape, body_pos, body_quat, camera_from_world: np.ndarray,
+def render_frame(bg: np.ndarray, shape: body_mod.BodyShape, body_pos: np.ndarray, body_quat: np.ndarray, camera_from_world: np.ndarray,
                  intrinsics: np.ndarray, colors: np.ndarray | None = None) -> np.ndarray:
     """Draw one pose (body_pos (17, 3) m, body_quat (17, 4) world) over a background image."""
     cv2 = _cv2()
@@ -185,7 +185,7 @@ def render_frames(shape: body_mod.BodyShape, qpos: np.ndarray, world_from_camera
         yield render_frame(bg, shape, bp[t], bq[t], cam_from_world, intrinsics, colors)
 
 
-def write_video(path, frames, fps: float) -> int:
+def write_video(path: Path | str, frames: Iterable[np.ndarray], fps: float) -> int:
     """Write RGB frames to an mp4; uses diffphy_core.video when that module is present."""
     try:
         from .video import write_video as _write

@@ -52,7 +52,7 @@ def _open(path: Path):
     return cap
 
 
-def probe(path) -> VideoInfo:
+def probe(path: Path | str) -> VideoInfo:
     """Frame rate, frame count and size of a video; decodes the first frame to prove it is readable.
 
     The frame count comes from the container; when it is missing (<= 0) the frames are counted.
@@ -79,7 +79,7 @@ def probe(path) -> VideoInfo:
     return VideoInfo(path=str(path), fps=fps, n_frames=n, width=int(w), height=int(h))
 
 
-def read_frame(path, i: int) -> np.ndarray:
+def read_frame(path: Path | str, i: int) -> np.ndarray:
     """Frame i (0-based) as RGB uint8 (H, W, 3)."""
     cv2 = _cv2()
     path = Path(path)
@@ -98,7 +98,7 @@ def read_frame(path, i: int) -> np.ndarray:
     return cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
 
 
-def iter_frames(path, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
+def iter_frames(path: Path | str, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
     """Yield RGB uint8 (H, W, 3) frames start..stop-1 in order (decoding sequentially)."""
     cv2 = _cv2()
     path = Path(path)
@@ -129,7 +129,7 @@ def thumbnail(frame: np.ndarray, max_side: int) -> np.ndarray:
     return cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
 
 
-def write_video(path, frames: Iterable[np.ndarray], fps: float) -> int:
+def write_video(path: Path | str, frames: Iterable[np.ndarray], fps: float) -> int:
     """Write RGB uint8 (H, W, 3) frames to an mp4 (MPEG-4 Part 2, fourcc mp4v). Returns the count.
 
     Written to a temporary file beside `path` and renamed at the end, so a failure never leaves a

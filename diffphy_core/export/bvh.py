@@ -13,12 +13,17 @@ farthest landmark (or capsule end when it has none), e.g. the head top, the toes
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .. import skeleton
 from .frames import quat_to_yup, sample_track, vec_to_yup
+
+if TYPE_CHECKING:
+    from ..body import BodyShape
+    from ..result import ReconstructionResult
 
 ROOT_CHANNELS = ("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation")
 JOINT_CHANNELS = ("Zrotation", "Xrotation", "Yrotation")
@@ -44,7 +49,7 @@ def dfs_order() -> list[str]:
     return out
 
 
-def end_site_m(shape, body_index: int) -> np.ndarray:
+def end_site_m(shape: BodyShape, body_index: int) -> np.ndarray:
     """Tip of a leaf body in its own frame (z-up, m): farthest landmark, else farthest capsule end."""
     lm = shape.landmark_offsets_m[skeleton.LANDMARK_BODY_INDEX == body_index]
     d = np.linalg.norm(lm, axis=-1) if len(lm) else np.zeros(0)
@@ -62,7 +67,7 @@ def euler_zxy_deg(q_wxyz: np.ndarray) -> np.ndarray:
     return np.degrees(np.unwrap(ang, axis=0))
 
 
-def export_bvh(result, path, source: str = "physics", fps: float | None = None) -> list[Path]:
+def export_bvh(result: ReconstructionResult, path: Path | str, source: str = "physics", fps: float | None = None) -> list[Path]:
     """Write `path` (.bvh). Returns [path]."""
     path = Path(path)
     tr = sample_track(result, source, fps)

@@ -6,12 +6,16 @@ Time convention: video frame i is at t = i / fps; simulation step s covers [s * 
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .. import body as body_mod
 from .. import quat
 from ..errors import InputError
+
+if TYPE_CHECKING:
+    from ..result import ReconstructionResult
 
 GRAVITY_M_S2 = 9.81
 
@@ -62,7 +66,7 @@ class Track:
         return np.concatenate([self.root_pos_m, self.root_quat, self.joint_quats.reshape(-1, 64)], -1)
 
 
-def check_fps(fps, field: str = "fps") -> float | None:
+def check_fps(fps: float | str | None, field: str = "fps") -> float | None:
     if fps is None:
         return None
     try:
@@ -117,7 +121,7 @@ def resample_qpos(qpos: np.ndarray, video_fps: float, times_s: np.ndarray) -> np
     return np.concatenate([pos, quats.reshape(-1, 68)], -1)
 
 
-def sample_track(result, source: str = "physics", fps: float | None = None) -> Track:
+def sample_track(result: ReconstructionResult, source: str = "physics", fps: float | None = None) -> Track:
     """The result's physics or kinematic track at the video fps (fps None) or resampled to fps."""
     if source not in ("physics", "kinematics"):
         raise InputError(None, f"source must be 'physics' or 'kinematics', found {source!r}.",
@@ -145,7 +149,7 @@ def sample_track(result, source: str = "physics", fps: float | None = None) -> T
                  landmarks_m=np.asarray(lm))
 
 
-def has_kinetics(result) -> bool:
+def has_kinetics(result: ReconstructionResult) -> bool:
     tau = np.asarray(result.joint_torques_nm)
     return tau.ndim == 2 and tau.shape[0] > 0 and float(result.sim_dt_s) > 0
 
@@ -182,7 +186,7 @@ class FrameKinetics:
     contact_groups: tuple[str, ...]
 
 
-def frame_kinetics(result, times_s: np.ndarray, fps: float) -> FrameKinetics:
+def frame_kinetics(result: ReconstructionResult, times_s: np.ndarray, fps: float) -> FrameKinetics:
     tau = np.asarray(result.joint_torques_nm, np.float64)
     f = np.asarray(result.contact_force_n, np.float64)
     cop = np.asarray(result.contact_cop_m, np.float64)

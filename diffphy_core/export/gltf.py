@@ -11,6 +11,7 @@ animation support show frame 0. Keyframe times are seconds from the first frame.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pygltflib as gl
@@ -18,6 +19,10 @@ import trimesh
 
 from .. import skeleton
 from .frames import YUP_FROM_ZUP, quat_to_yup, sample_track, vec_to_yup
+
+if TYPE_CHECKING:
+    from ..body import BodyShape
+    from ..result import ReconstructionResult
 
 BODY_RGBA = (0.85, 0.55, 0.35, 1.0)
 GROUND_RGBA = (0.55, 0.57, 0.6, 1.0)
@@ -37,7 +42,7 @@ def capsule_mesh(fromto_m: np.ndarray, radius_m: float) -> trimesh.Trimesh:
     return m
 
 
-def body_meshes(shape) -> list[trimesh.Trimesh | None]:
+def body_meshes(shape: BodyShape) -> list[trimesh.Trimesh | None]:
     """Per body (BODIES order): its capsules merged, in the body frame, converted to y-up axes."""
     out = []
     for i in range(len(skeleton.BODIES)):
@@ -96,7 +101,7 @@ def _xyzw(q_wxyz: np.ndarray) -> np.ndarray:
     return np.asarray(q_wxyz)[..., [1, 2, 3, 0]]
 
 
-def export_glb(result, path, source: str = "physics", fps: float | None = None) -> list[Path]:
+def export_glb(result: ReconstructionResult, path: Path | str, source: str = "physics", fps: float | None = None) -> list[Path]:
     """Write `path` (.glb). Returns [path]."""
     path = Path(path)
     tr = sample_track(result, source, fps)

@@ -9,6 +9,7 @@ The model's keyframe `frame0` holds the first frame, so `python -m mujoco.viewer
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -16,10 +17,15 @@ from .. import body as body_mod
 from .. import skeleton
 from .frames import sample_track
 
+if TYPE_CHECKING:
+    import mujoco
+
+    from ..result import ReconstructionResult
+
 GROUND_HALF_SIZE_M = 50.0
 
 
-def scene_spec(result):
+def scene_spec(result: ReconstructionResult) -> mujoco.MjSpec:
     """MjSpec of body + ground + boxes (static geoms that collide with the body's capsules)."""
     import mujoco
 
@@ -44,7 +50,7 @@ def qpos_path_for(path_xml: Path) -> Path:
     return path_xml.with_name(path_xml.stem + "_qpos.npz")
 
 
-def export_mjcf(result, path, source: str = "physics", fps: float | None = None) -> list[Path]:
+def export_mjcf(result: ReconstructionResult, path: Path | str, source: str = "physics", fps: float | None = None) -> list[Path]:
     """Write `path` (.xml) and `<stem>_qpos.npz` beside it. Returns [xml, npz]."""
     import mujoco
 

@@ -11,11 +11,15 @@ from __future__ import annotations
 import csv
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .. import skeleton
 from .frames import GRAVITY_M_S2, frame_kinetics, has_kinetics, sample_track
+
+if TYPE_CHECKING:
+    from ..result import ReconstructionResult
 
 FORMAT_VERSION = 1
 DOF_NAMES = tuple(f"{j}_{a}" for j in skeleton.JOINTS for a in "xyz")
@@ -54,7 +58,7 @@ def _col(name: str) -> str:
     return name.replace(":", "_").replace(" ", "_")
 
 
-def export_npz(result, path, source: str = "physics", fps: float | None = None) -> list[Path]:
+def export_npz(result: ReconstructionResult, path: Path | str, source: str = "physics", fps: float | None = None) -> list[Path]:
     """Write `path` (.npz) and `<stem>_frames.csv`. Returns [npz, csv]."""
     path = Path(path)
     tr = sample_track(result, source, fps)

@@ -170,7 +170,7 @@ def _err(path, problem, field=None):
     return InputError(path, problem, "pass a valid BVH file (HIERARCHY with ROOT/JOINT/End Site blocks, then MOTION).", field)
 
 
-def parse_bvh(text: str, path="<bvh>") -> BvhMotion:
+def parse_bvh(text: str, path: Path | str = "<bvh>") -> BvhMotion:
     tok = text.split()
     n = len(tok)
     i = 0
@@ -295,7 +295,7 @@ def parse_bvh(text: str, path="<bvh>") -> BvhMotion:
                      channels=channels, frames=frames, fps=1.0 / dt, path=str(path))
 
 
-def load_bvh(path) -> BvhMotion:
+def load_bvh(path: Path | str) -> BvhMotion:
     path = Path(path)
     if not path.exists():
         raise InputError(path, "file not found.", "check the path.")
@@ -430,7 +430,7 @@ def infer_unit(motion: BvhMotion, mapping: dict[str, list[str]] | None = None,
     return n1, s1, H * s1
 
 
-def unit_scale(motion: BvhMotion, unit=None, mapping: dict[str, list[str]] | None = None,
+def unit_scale(motion: BvhMotion, unit: str | float | None = None, mapping: dict[str, list[str]] | None = None,
                positions: np.ndarray | None = None) -> float:
     """Metres per file unit: `unit` if given, else `infer_unit` (see module docstring)."""
     if unit is not None:
@@ -591,7 +591,8 @@ def _derive_heel(ankle, toe, knee):
     return ankle + a_ * d + b_ * nrm
 
 
-def bvh_landmarks_world(motion: BvhMotion, unit=None, mapping: dict[str, list[str]] | None = None):
+def bvh_landmarks_world(motion: BvhMotion, unit: str | float | None = None,
+                        mapping: dict[str, list[str]] | None = None) -> tuple[np.ndarray, float]:
     """Our 22 landmarks from a BVH motion: ((T, 22, 3) world z-up metres, NaN where unmapped; fps)."""
     m = _match_user_names(motion, mapping) if mapping is not None else detect_mapping(motion)
     idx = {n: k for k, n in enumerate(motion.names)}
@@ -622,7 +623,7 @@ def bvh_landmarks_world(motion: BvhMotion, unit=None, mapping: dict[str, list[st
     return out, motion.fps
 
 
-def parse_mapping(spec: str, path="--bvh-map") -> dict[str, list[str]]:
+def parse_mapping(spec: str, path: Path | str = "--bvh-map") -> dict[str, list[str]]:
     """'pelvis=LHip+RHip,l_hip=LHip' -> {'pelvis': ['LHip', 'RHip'], 'l_hip': ['LHip']}."""
     out = {}
     for part in filter(None, (p.strip() for p in spec.split(","))):
@@ -672,7 +673,8 @@ def _camera_pose(landmarks_world: np.ndarray, distance_m: float, height_m: float
 
 
 def mocap_to_estimates(landmarks_world: np.ndarray, fps: float, distance_m: float = 4.5, height_m: float = 1.3,
-                       image_size: tuple[int, int] = (1280, 720), focal_px: float = 1000.0):
+                       image_size: tuple[int, int] = (1280, 720), focal_px: float = 1000.0,
+                       ) -> tuple[KinematicEstimates, np.ndarray]:
     """Clean mocap seen by a virtual static camera -> (KinematicEstimates 'diffphy22', world_from_camera (4, 4)).
 
     landmarks_world (T, 22, 3) z-up metres. The camera stands `distance_m` from the motion's mean
@@ -696,7 +698,8 @@ def mocap_to_estimates(landmarks_world: np.ndarray, fps: float, distance_m: floa
     return est, world_from_camera
 
 
-def load_bvh_estimates(path, unit=None, mapping=None, **camera_kw) -> KinematicEstimates:
+def load_bvh_estimates(path: Path | str, unit: str | float | None = None, mapping: dict[str, list[str]] | None = None,
+                       **camera_kw) -> KinematicEstimates:
     """Importer `bvh`: a BVH file -> clean-mocap estimates seen by the virtual camera."""
     motion = load_bvh(path)
     lm, fps = bvh_landmarks_world(motion, unit, mapping)

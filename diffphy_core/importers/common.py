@@ -6,6 +6,7 @@ Units: metres for 3D, pixels for 2D; intrinsics are (fx, fy, cx, cy) in pixels.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -16,7 +17,7 @@ from ..errors import InputError
 UNIT_SCALE_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 
 
-def require_file(path) -> Path:
+def require_file(path: Path | str) -> Path:
     path = Path(path)
     if not path.exists():
         raise InputError(path, "file not found.", "check the path.")
@@ -25,7 +26,7 @@ def require_file(path) -> Path:
     return path
 
 
-def load_arrays(path, allow_pickle: bool = False) -> dict[str, np.ndarray]:
+def load_arrays(path: Path | str, allow_pickle: bool = False) -> dict[str, np.ndarray]:
     """Read a .npy (key 'arr_0') or .npz file into a dict of arrays, never unpickling.
 
     Raises InputError for unreadable files and for pickled content (object arrays).
@@ -49,7 +50,7 @@ def load_arrays(path, allow_pickle: bool = False) -> dict[str, np.ndarray]:
     return out
 
 
-def numeric(a, path, field: str, ndim: int | None = None, last: tuple[int, ...] | None = None) -> np.ndarray:
+def numeric(a: object, path: Path | str, field: str, ndim: int | None = None, last: tuple[int, ...] | None = None) -> np.ndarray:
     """Convert to float64, checking the dtype is numeric and the shape's rank/trailing dims."""
     arr = np.asarray(a)
     if arr.dtype.kind not in "biuf":
@@ -79,7 +80,7 @@ def body_extent(points: np.ndarray) -> float:
     return float(np.median(ext)) if ext else float("nan")
 
 
-def length_scale(points: np.ndarray, path, unit: str | None = None, field: str = "joints") -> tuple[float, str]:
+def length_scale(points: np.ndarray, path: Path | str, unit: str | None = None, field: str = "joints") -> tuple[float, str]:
     """Metres per unit of `points` (T, K, 3): from `unit` if given, else from the body's extent.
 
     Rule: extent E (about the body height) in [0.3, 3] -> metres, in [30, 300] -> centimetres,
@@ -100,7 +101,8 @@ def length_scale(points: np.ndarray, path, unit: str | None = None, field: str =
                      "centimetres 30-300, millimetres 300-3000).", "pass --unit m, cm or mm.", field)
 
 
-def resolve_intrinsics(intrinsics, width: int, height: int, path="<intrinsics>") -> np.ndarray:
+def resolve_intrinsics(intrinsics: Sequence[float] | np.ndarray | None, width: int, height: int,
+                       path: Path | str = "<intrinsics>") -> np.ndarray:
     """(4,) fx, fy, cx, cy in pixels: the given ones (checked) or camera.default_intrinsics."""
     if intrinsics is None:
         return camera.default_intrinsics(width, height)
@@ -111,7 +113,7 @@ def resolve_intrinsics(intrinsics, width: int, height: int, path="<intrinsics>")
     return k
 
 
-def image_size(width, height, path, hint: str = "pass --width W --height H") -> tuple[int, int]:
+def image_size(width: int | None, height: int | None, path: Path | str, hint: str = "pass --width W --height H") -> tuple[int, int]:
     if width is None or height is None:
         raise InputError(path, "the image size is not stored in this format.", f"{hint} (pixels).", "image_size")
     try:

@@ -28,6 +28,9 @@ intrinsics (confidence 1).
 """
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Sequence
+
 import numpy as np
 
 from .. import camera
@@ -73,7 +76,9 @@ def _load_2d(path, T):
     return uv, conf
 
 
-def load_h36m(path, fps, width, height, intrinsics=None, keypoints2d=None, unit=None) -> KinematicEstimates:
+def load_h36m(path: Path | str, fps: float | None, width: int | None, height: int | None,
+              intrinsics: Sequence[float] | np.ndarray | None = None, keypoints2d: Path | str | None = None,
+              unit: str | None = None) -> KinematicEstimates:
     if fps is None:
         raise InputError(path, "this format stores no frame rate.", "pass --fps (the video's frames per second).", "fps")
     w, h = common.image_size(width, height, path)

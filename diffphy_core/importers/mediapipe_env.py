@@ -158,7 +158,7 @@ def ensure(d: Path | None = None, log: Callable[[str], None] | None = _stderr_lo
     return py
 
 
-def run_worker(video, frames: int, model_complexity: int = 1, progress: Callable[[int, int], None] | None = None,
+def run_worker(video: Path | str, frames: int, model_complexity: int = 1, progress: Callable[[int, int], None] | None = None,
                python: Path | None = None) -> dict:
     """Run mediapipe_worker.py on `video` (its first `frames` frames) in the MediaPipe environment;
     returns the arrays it wrote. progress(done, total) is called as frames finish."""

@@ -33,7 +33,7 @@ detection get NaN keypoints and confidence 0.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -49,8 +49,9 @@ INSTALL_HINT = ("`diffphy estimate VIDEO --out est.npz` installs mediapipe==0.10
                 "use (or `diffphy estimate --setup` beforehand)")
 
 
-def from_mediapipe_arrays(keypoints_2d_px, world_landmarks_3d_m, fps: float, width: int, height: int,
-                          intrinsics=None, path="<mediapipe arrays>") -> KinematicEstimates:
+def from_mediapipe_arrays(keypoints_2d_px: np.ndarray, world_landmarks_3d_m: np.ndarray, fps: float, width: int,
+                          height: int, intrinsics: Sequence[float] | np.ndarray | None = None,
+                          path: Path | str = "<mediapipe arrays>") -> KinematicEstimates:
     """MediaPipe Pose arrays -> KinematicEstimates (convention blazepose33).
 
     keypoints_2d_px (T, 33, 4): x px, y px, relative z, visibility (NaN rows: no detection).
@@ -82,7 +83,7 @@ def from_mediapipe_arrays(keypoints_2d_px, world_landmarks_3d_m, fps: float, wid
                               keypoints_2d=uv, confidence_2d=vis, joints_3d=joints)
 
 
-def load_mediapipe_npz(path, intrinsics=None, fps: float | None = None) -> KinematicEstimates:
+def load_mediapipe_npz(path: Path | str, intrinsics: Sequence[float] | np.ndarray | None = None, fps: float | None = None) -> KinematicEstimates:
     """Importer `mediapipe-npz`: a .npz with keys keypoints_2d_px (T,33,4), world_landmarks_3d_m
     (T,33,4), video_fps, width, height (the layout of ../shared/data/keypoints/*.npz)."""
     raw = common.load_arrays(path)
@@ -104,7 +105,7 @@ def load_mediapipe_npz(path, intrinsics=None, fps: float | None = None) -> Kinem
                                  intrinsics, path)
 
 
-def estimate_video(path, intrinsics=None, model_complexity: int = 1,
+def estimate_video(path: Path | str, intrinsics: Sequence[float] | np.ndarray | None = None, model_complexity: int = 1,
                    progress: Callable[[int, int], None] | None = None,
                    max_frames: int | None = None) -> KinematicEstimates:
     """Run MediaPipe Pose (solutions.pose, video mode) on every frame of a video (or its first

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -120,7 +121,7 @@ def _pick_people(frames: list[list[np.ndarray]]) -> np.ndarray:
     return out
 
 
-def read_openpose_folder(folder) -> np.ndarray:
+def read_openpose_folder(folder: Path | str) -> np.ndarray:
     """(T, 25, 3) x px, y px, confidence from a folder of OpenPose BODY_25 per-frame JSON files."""
     folder = Path(folder)
     if not folder.exists():
@@ -150,7 +151,7 @@ def read_openpose_folder(folder) -> np.ndarray:
     return out
 
 
-def read_coco17_json(path) -> np.ndarray:
+def read_coco17_json(path: Path | str) -> np.ndarray:
     """(T, 17, 3) x px, y px, confidence from a COCO-17 JSON (see module docstring)."""
     path = common.require_file(path)
     d = _read_json(path)
@@ -200,7 +201,8 @@ def read_coco17_json(path) -> np.ndarray:
     return np.stack(rows)
 
 
-def lift_weak_perspective(uv_px: np.ndarray, conf: np.ndarray, convention: str, intrinsics: np.ndarray, path) -> np.ndarray:
+def lift_weak_perspective(uv_px: np.ndarray, conf: np.ndarray, convention: str, intrinsics: np.ndarray,
+                          path: Path | str) -> np.ndarray:
     """(T, K, 2) px -> (T, K, 3) camera metres at one depth per frame (see module docstring)."""
     names = skeleton.CONVENTION_NAMES[convention]
     ls, rs, lh, rh = (names.index(n) for n in _TORSO[convention])
@@ -218,8 +220,9 @@ def lift_weak_perspective(uv_px: np.ndarray, conf: np.ndarray, convention: str, 
     return np.concatenate([xn * z[:, None, None], np.broadcast_to(z[:, None, None], xn.shape[:2] + (1,))], -1)
 
 
-def to_estimates(kp: np.ndarray, convention: str, fps, width, height, intrinsics=None, joints3d=None,
-                 path="<keypoints>", unit: str | None = None) -> KinematicEstimates:
+def to_estimates(kp: np.ndarray, convention: str, fps: float | None, width: int | None, height: int | None,
+                 intrinsics: Sequence[float] | np.ndarray | None = None, joints3d: Path | str | None = None,
+                 path: Path | str = "<keypoints>", unit: str | None = None) -> KinematicEstimates:
     if fps is None:
         raise InputError(path, "this format stores no frame rate.", "pass --fps (the video's frames per second).", "fps")
     w, h = common.image_size(width, height, path)
@@ -247,9 +250,13 @@ def _first_array(path):
                      "save the 3D joints with np.save (a .npy) or under one of those keys.", "joints3d")
 
 
-def load_openpose(folder, fps, width, height, intrinsics=None, joints3d=None, unit=None) -> KinematicEstimates:
+def load_openpose(folder: Path | str, fps: float | None, width: int | None, height: int | None,
+                  intrinsics: Sequence[float] | np.ndarray | None = None, joints3d: Path | str | None = None,
+                  unit: str | None = None) -> KinematicEstimates:
     return to_estimates(read_openpose_folder(folder), "body25", fps, width, height, intrinsics, joints3d, folder, unit)
 
 
-def load_coco17(path, fps, width, height, intrinsics=None, joints3d=None, unit=None) -> KinematicEstimates:
+def load_coco17(path: Path | str, fps: float | None, width: int | None, height: int | None,
+                intrinsics: Sequence[float] | np.ndarray | None = None, joints3d: Path | str | None = None,
+                unit: str | None = None) -> KinematicEstimates:
     return to_estimates(read_coco17_json(path), "coco17", fps, width, height, intrinsics, joints3d, path, unit)

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import pickle
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -84,7 +85,9 @@ def _load_pickle(path: Path) -> dict:
     return {str(k): _to_numpy(v) for k, v in obj.items()}
 
 
-def load_smpl_joints(path, fps, width, height, intrinsics=None, allow_pickle: bool = False, unit=None,
+def load_smpl_joints(path: Path | str, fps: float | None, width: int | None, height: int | None,
+                     intrinsics: Sequence[float] | np.ndarray | None = None, allow_pickle: bool = False,
+                     unit: str | None = None,
                      joints_key: str | None = None, transl_key: str | None = None) -> KinematicEstimates:
     path = common.require_file(path)
     if path.suffix.lower() in PICKLE_SUFFIXES:
