@@ -335,7 +335,8 @@ def _validate(landmarks, weights, init_qpos):
 
 
 # ---------------------------------------------------------------- public API
-def solve_ik(shape: body.BodyShape, landmarks, weights, init_qpos=None, iterations: int = 25,
+def solve_ik(shape: body.BodyShape, landmarks: np.ndarray, weights: np.ndarray, init_qpos: np.ndarray | None = None,
+             iterations: int = 25,
              weights_cfg: IKWeights = IKWeights(), smooth_rounds: int = 1) -> np.ndarray:
     """Poses (T, 71) whose landmarks best match the given ones (any frame; usually the camera's).
 
@@ -399,7 +400,7 @@ def solve_ik(shape: body.BodyShape, landmarks, weights, init_qpos=None, iteratio
     return np.concatenate([pos, root_q, jq.reshape(T, -1)], -1)
 
 
-def landmark_error_m(shape: body.BodyShape, qpos: np.ndarray, landmarks, weights) -> np.ndarray:
+def landmark_error_m(shape: body.BodyShape, qpos: np.ndarray, landmarks: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """(T, 22) distance (m) between the pose's landmarks and the given ones; NaN where weight 0."""
     qpos = np.asarray(qpos, np.float64)
     _, _, lm = body.forward_kinematics(shape, *skeleton.split_qpos(qpos))
@@ -407,7 +408,7 @@ def landmark_error_m(shape: body.BodyShape, qpos: np.ndarray, landmarks, weights
     return np.where(np.asarray(weights) > 0, err, np.nan)
 
 
-def finite_difference_qvel(qpos, dt_s: float) -> np.ndarray:
+def finite_difference_qvel(qpos: np.ndarray, dt_s: float) -> np.ndarray:
     """(T, 71) poses -> (T, 54) MuJoCo velocities by central differences (one-sided at the ends).
 
     Layout as MuJoCo's free root + ball joints: root linear velocity (m/s, world frame), root
@@ -453,8 +454,8 @@ def _bounded(shift: np.ndarray, max_norm: float) -> np.ndarray:
 CALIBRATED_LANDMARKS = ("pelvis", "spine", "thorax", "nose", "head", "head_top", "l_heel", "r_heel", "l_toe", "r_toe")
 
 
-def calibrate_landmarks(shape: body.BodyShape, qpos: np.ndarray, landmarks, weights,
-                        names=CALIBRATED_LANDMARKS, max_shift_m: float = 0.15) -> body.BodyShape:
+def calibrate_landmarks(shape: body.BodyShape, qpos: np.ndarray, landmarks: np.ndarray, weights: np.ndarray,
+                        names: tuple[str, ...] = CALIBRATED_LANDMARKS, max_shift_m: float = 0.15) -> body.BodyShape:
     """Move non-joint landmarks to where this clip's estimator puts them on the body.
 
     For each named landmark, the offset in its body's frame that best fits the observations over all
@@ -484,8 +485,8 @@ CALIBRATED_JOINT_PAIRS = (("l_shoulder", "r_shoulder"), ("l_hip", "r_hip"))
 NON_ANATOMICAL_HIPS = ("coco17", "blazepose33", "body25")
 
 
-def calibrate_joint_offsets(shape: body.BodyShape, qpos: np.ndarray, landmarks, weights,
-                            pairs=CALIBRATED_JOINT_PAIRS, max_shift_m: float = 0.08) -> body.BodyShape:
+def calibrate_joint_offsets(shape: body.BodyShape, qpos: np.ndarray, landmarks: np.ndarray, weights: np.ndarray,
+                            pairs: tuple[tuple[str, str], ...] = CALIBRATED_JOINT_PAIRS, max_shift_m: float = 0.08) -> body.BodyShape:
     """Place shoulders and hips on their parent where this clip's joints are.
 
     For a joint whose landmark is its body's origin, the offset in the parent's frame that best fits

@@ -54,7 +54,7 @@ class CalibratedCamera:
         return -self.R.T @ self.t
 
 
-def load_qca(path) -> dict[str, CalibratedCamera]:
+def load_qca(path: Path | str) -> dict[str, CalibratedCamera]:
     """Parse a Qualisys calibration file: {serial: CalibratedCamera}, in file order."""
     path = Path(path)
     if not path.exists():
@@ -102,7 +102,8 @@ def project(P: np.ndarray, points_w: np.ndarray) -> np.ndarray:
     return h[..., :2] / h[..., 2:3]
 
 
-def triangulate_points(uv_px, conf, projections, min_conf: float = 0.3):
+def triangulate_points(uv_px: np.ndarray, conf: np.ndarray, projections: np.ndarray | list[np.ndarray],
+                       min_conf: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
     """Confidence-weighted linear (DLT) triangulation.
 
     uv_px (V, N, 2) pixels, conf (V, N) in [0, 1], projections (V, 3, 4). A view enters a point's
@@ -132,8 +133,8 @@ def triangulate_points(uv_px, conf, projections, min_conf: float = 0.3):
     return pts, n
 
 
-def triangulate(uv_px, conf, cameras: list[CalibratedCamera], min_conf: float = 0.3,
-                reject_px: float | None = 40.0):
+def triangulate(uv_px: np.ndarray, conf: np.ndarray, cameras: list[CalibratedCamera], min_conf: float = 0.3,
+                reject_px: float | None = 40.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Triangulate (V, T, K, 2) keypoints of V calibrated views.
 
     With reject_px, a point seen by 3+ views whose worst view reprojects more than reject_px away

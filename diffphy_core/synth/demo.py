@@ -12,6 +12,7 @@ import shutil
 import tempfile
 import warnings
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -47,9 +48,10 @@ def _motion_digest(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def make_demo(out_dir, seed: int = 0, seconds: float | None = None, motion_path=None,
+def make_demo(out_dir: Path | str, seed: int = 0, seconds: float | None = None, motion_path: Path | str | None = None,
               params: ErrorParams = ErrorParams(),  # noqa: B008 (a frozen dataclass: immutable)
-              convention: str = "blazepose33", video: bool = True, progress=None) -> dict[str, Path]:
+              convention: str = "blazepose33", video: bool = True,
+              progress: Callable[[int, int], None] | None = None) -> dict[str, Path]:
     """Write a synthetic demo into out_dir and return its paths:
 
     video.mp4 (the rendered clip), estimates.npz (what an estimator would output: `convention`
@@ -122,7 +124,7 @@ def _demo_is_current(d: Path) -> bool:
             and all((d / f).is_file() for f in ("video.mp4", "estimates.npz", "ground_truth.npz")))
 
 
-def ensure_builtin_demo(cache_dir=None) -> Path:
+def ensure_builtin_demo(cache_dir: Path | str | None = None) -> Path:
     """The built-in demo's folder (seed 0, full length), generated on first use and reused while
     the generator and static/demo_motion.json are unchanged. Built in a temporary folder and
     moved into place, so a concurrent or interrupted run never leaves a half-written demo."""

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 from scipy.interpolate import PchipInterpolator
@@ -99,7 +100,7 @@ def _track(raw: dict, channels, path, where: str) -> dict[str, Track]:
     return out
 
 
-def load_motion(path=None) -> MotionSpec:
+def load_motion(path: Path | str | None = None) -> MotionSpec:
     """Read and check a motion description (default: static/demo_motion.json)."""
     path = Path(path) if path is not None else DEFAULT_MOTION_PATH
     try:
@@ -167,7 +168,8 @@ def ankle_height_m(shape: body_mod.BodyShape) -> float:
     return float(-low.min())
 
 
-def two_bone_leg_ik(hip_m, hip_R, ankle_m, foot_R, thigh_m: float, shin_m: float):
+def two_bone_leg_ik(hip_m: np.ndarray, hip_R: np.ndarray, ankle_m: np.ndarray, foot_R: np.ndarray, thigh_m: float,
+                    shin_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Analytic two-bone IK of one leg.
 
     hip_m (T, 3) hip-joint positions and hip_R (T, 3, 3) the pelvis rotation (the hip's parent);
@@ -248,7 +250,7 @@ def demo_body(spec: MotionSpec) -> body_mod.BodyShape:
 
 
 # ---------------------------------------------------------------- virtual camera
-def look_at(position_m, target_m) -> np.ndarray:
+def look_at(position_m: Sequence[float] | np.ndarray, target_m: Sequence[float] | np.ndarray) -> np.ndarray:
     """world_from_camera (4, 4) of a camera at `position_m` looking at `target_m`, image upright
     (camera x right, y down, z forward; world z up)."""
     eye = np.asarray(position_m, np.float64)
@@ -261,7 +263,7 @@ def look_at(position_m, target_m) -> np.ndarray:
     return T
 
 
-def demo_camera(spec: MotionSpec):
+def demo_camera(spec: MotionSpec) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
     """(world_from_camera (4, 4), intrinsics (4,) fx fy cx cy px, image_size (w, h) px)."""
     c = spec.camera
     w, h = (int(v) for v in c["image_size_px"])
@@ -288,7 +290,7 @@ _EXTRA_POINTS: dict[str, tuple[str, tuple[float, float, float], str]] = {
 SYNTH_CONVENTIONS = ("blazepose33", "coco17", "diffphy22")
 
 
-def keypoint_table(shape: body_mod.BodyShape, convention: str):
+def keypoint_table(shape: body_mod.BodyShape, convention: str) -> tuple[np.ndarray, np.ndarray]:
     """(body index (K,), offset in that body's frame (K, 3) m) of each keypoint of `convention`.
 
     A keypoint that maps alone onto one of our landmarks takes that landmark's place; the others
