@@ -26,13 +26,21 @@ def _modules():
         yield importlib.import_module(info.name)
 
 
+def _function(obj):
+    """The Python function behind obj (a jax.jit or functools.wraps wrapper unwrapped), else None."""
+    if not inspect.isfunction(obj) and callable(obj) and hasattr(obj, "__wrapped__"):
+        obj = inspect.unwrap(obj)
+    return obj if inspect.isfunction(obj) else None
+
+
 def _public_functions(module):
     """(qualname, function) for the public functions and public methods of public classes of `module`."""
     for name, obj in vars(module).items():
         if name.startswith("_"):
             continue
-        if inspect.isfunction(obj) and obj.__module__ == module.__name__:
-            yield name, obj
+        fn = _function(obj)
+        if fn is not None and fn.__module__ == module.__name__:
+            yield name, fn
         elif inspect.isclass(obj) and obj.__module__ == module.__name__:
             for mname, member in vars(obj).items():
                 if mname.startswith("_"):
@@ -41,7 +49,8 @@ def _public_functions(module):
                     member = member.__func__
                 elif isinstance(member, property):
                     member = member.fget
-                if inspect.isfunction(member) and member.__module__ == module.__name__:
+                member = _function(member)
+                if member is not None and member.__module__ == module.__name__:
                     yield f"{name}.{mname}", member
 
 
