@@ -12,8 +12,8 @@ import pkgutil
 
 import diffphy_core
 
-#: modules not checked yet. optimize.py: the lead annotates it in main (it is being edited there).
-EXEMPT_MODULES = {"diffphy_core.optimize"}
+#: modules not checked; keep this empty
+EXEMPT_MODULES: set[str] = set()
 #: single functions not checked ("module.qualname"); keep this empty
 EXEMPT_FUNCTIONS: set[str] = set()
 
