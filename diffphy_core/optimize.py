@@ -92,8 +92,8 @@ class Settings:
     # window's solution (receding horizon) instead of the first guess
     warm_start: bool = True
     # fall guard: a window whose simulated root leaves the kinematic root by more than guard_root_m
-    # (m, at any of its frames) is searched again, up to guard_rounds more basin-hopping rounds of
-    # basin_steps searches each, before the run moves on (0 = off, the paper)
+    # (m, at any of its frames) is searched again, up to guard_rounds more local searches of
+    # `iterations` BFGS steps from its best point, before the run moves on (0 = off, the paper)
     guard_root_m: float = 0.0
     guard_rounds: int = 0
 
@@ -135,7 +135,7 @@ PRESETS: dict[str, Settings] = {
     "paper": Settings(),
     "fast": Settings(window_steps=101, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0,
                      w_root=100.0, w_joint=1.0, w_slide=1000.0, w_smooth=0.1, w_root_vel=10.0, w_jerk=10.0,
-                     guard_root_m=0.05, guard_rounds=2),
+                     guard_root_m=0.05, guard_rounds=4),
 }
 #: what `diffphy reconstruct`, the studio and the benches use unless told otherwise: the paper's
 #: constants take hours per clip on a CPU, and on the clean accuracy bench "fast" was also the more
@@ -589,6 +589,7 @@ def _solve_window(obj: WindowObjective, setup, settings: Settings, plan: WindowP
                          basin.batch_rows(settings), cancel, on_best, mask)
     x0 = window_start_point(obj.n_vars, plan, start, guess, prev)
     kin_root = args.kin_q[:, :3]
+    guard_round = dataclasses.replace(settings, basin_steps=1)
     cancelled = False
     try:
         basin.basin_hopping(ev, x0, settings, rng, perturb, on_step)
@@ -596,9 +597,11 @@ def _solve_window(obj: WindowObjective, setup, settings: Settings, plan: WindowP
             if ev.best_frames is None or window_root_error_m(ev.best_frames, kin_root) <= settings.guard_root_m:
                 break
             stitch.guarded.add(wi)
-            # a fresh start from the best point (new curvature pairs, new perturbations): the
-            # window's search had stalled on a contact kink or in a basin that drifts
-            basin.basin_hopping(ev, ev.best_x, settings, np.random.default_rng([settings.seed, wi, extra + 1]),
+            # one more local search from the best point with fresh curvature pairs: the window's
+            # search had stalled (a line search that failed on a contact kink, or curvature pairs
+            # of the basin it left). No perturbation: on 4 s of Bandai walk, searches from
+            # perturbed starts (0.05 or 0.1 rad) never ended below the best point in these rounds
+            basin.basin_hopping(ev, ev.best_x, guard_round, np.random.default_rng([settings.seed, wi, extra + 1]),
                                 perturb, on_step)
     except Cancelled:
         cancelled = True
