@@ -52,7 +52,7 @@ ADVANCED_FIELDS = {
     "guard_root_m": ("Fall guard distance (m)", 0.01, 0.0,
                      "a window whose simulated root leaves the kinematic root by more than this is searched again; 0 = off"),
     "guard_rounds": ("Fall guard rounds", 1, 0,
-                     "at most this many more basin-hopping rounds for a window the fall guard catches; 0 = off"),
+                     "at most this many more local searches (from the best point) for a window the fall guard catches; 0 = off"),
     "seed": ("Random seed", 1, 0, "seed of the basin-hopping perturbations (same seed, same result)"),
 }
 

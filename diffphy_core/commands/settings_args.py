@@ -67,7 +67,7 @@ def add(p: argparse.ArgumentParser) -> None:
                    help="fall guard: search a window again when its simulated root leaves the kinematic root by "
                         "more than this (m; 0 = off)")
     p.add_argument("--guard-rounds", type=int,
-                   help="fall guard: at most this many more basin-hopping rounds per window (0 = off)")
+                   help="fall guard: at most this many more local searches per window, each from its best point (0 = off)")
     p.add_argument("--dtype", choices=("float64", "float32"),
                    help="precision of the simulation (float32: faster on a GPU)")
     p.add_argument("--max-contacts", type=int,
