@@ -16,6 +16,8 @@ POSITIVE = {"window_steps": "window-steps", "basin_steps": "basin-steps", "itera
             "sim_dt_s": "sim-dt", "kp": "kp", "kd": "kd", "solver_iterations": "solver-iterations"}
 #: the optimiser's batching (>= 0; 0 = auto)
 BATCHING = {"basin_candidates": "basin-candidates", "line_search_trials": "line-search-trials"}
+#: the fall guard (>= 0; 0 = off)
+GUARD = {"guard_root_m": "guard-root-m", "guard_rounds": "guard-rounds"}
 #: loss weights (>= 0)
 WEIGHTS = {"w_root": "w-root", "w_joint": "w-joint", "w_image": "w-image", "w_limit": "w-limit",
            "w_slide": "w-slide", "w_smooth": "w-smooth", "w_jerk": "w-jerk",
@@ -89,13 +91,14 @@ def settings_from(args: argparse.Namespace) -> Settings:
             raise InputError("<command line>", f"--{WEIGHTS[name]} must be 0 or more, found {v}.",
                              "pass a non-negative weight.", name)
     given.update({k: v for k, v in weights.items() if v is not None})
-    for name, flag in BATCHING.items():
-        v = getattr(args, name, None)
-        if v is not None and v < 0:
-            raise InputError("<command line>", f"--{flag} must be 0 (auto) or more, found {v}.",
-                             "pass 0 for auto or a positive count.", name)
-        if v is not None:
-            given[name] = v
+    for flags, zero in ((BATCHING, "auto"), (GUARD, "off")):
+        for name, flag in flags.items():
+            v = getattr(args, name, None)
+            if v is not None and v < 0:
+                raise InputError("<command line>", f"--{flag} must be 0 ({zero}) or more, found {v}.",
+                                 f"pass 0 ({zero}) or a positive value.", name)
+            if v is not None:
+                given[name] = v
     if (getattr(args, "max_contacts", None) or 0) < 0:
         raise InputError("<command line>", f"--max-contacts must be 0 or more, found {args.max_contacts}.",
                          "pass 0 (keep every contact) or a positive cap.", "max_contacts")
@@ -110,11 +113,4 @@ def settings_from(args: argparse.Namespace) -> Settings:
             raise InputError("<command line>", f"--overlap-frames must be 0 or more, found {ov}.",
                              "pass 0 (no look-ahead) or a positive count of frames.", "overlap_frames")
         fixed["overlap_frames"] = ov
-    for name, flag in (("guard_root_m", "guard-root-m"), ("guard_rounds", "guard-rounds")):
-        v = getattr(args, name, None)
-        if v is not None and v < 0:
-            raise InputError("<command line>", f"--{flag} must be 0 (off) or more, found {v}.",
-                             "pass 0 to turn the fall guard off or a positive value.", name)
-        if v is not None:
-            fixed[name] = v
     return dataclasses.replace(PRESETS[args.preset], **fixed, **{k: v for k, v in given.items() if v is not None})
