@@ -124,13 +124,14 @@ class Settings:
 #:     body had been handed on from window to window with too much speed and walked ahead);
 #:   - w_jerk 10 with the three above: TV 0.413 -> 0.298 (kinematics 0.286), foot skate 0.0 -> 1.8 %,
 #:     MPJPE-G 30.4 -> 31.5 mm.
-#: - the fall guard (5 cm, 2 more rounds) and w_joint 1.0 (the paper's 100:1 ratio of w_r to w_j,
-#:   which the 10x root weight had made 1000:1), one run each on 4 s of Bandai walk: MPJPE-G 208.6
-#:   -> 98.9 mm with the guard alone, -> 37.0 mm with both (82.4 with seed 1), -> 120.6 with w_joint
-#:   alone; the body no longer stumbles and turns 145 degrees mid-clip. On CMU 02_01 the guard alone
-#:   changed nothing (37.7) and both gave 46.7 mm. Tried and not kept, with both on (Bandai walk):
-#:   kd 40 (111.6), w_smooth 1.0 (99.4), w_landmark 100 (42.2), 21-frame windows with 10 frames of
-#:   look-ahead (60.6).
+#: - the fall guard (5 cm) and w_joint 1.0 (the paper's 100:1 ratio of w_r to w_j, which the 10x
+#:   root weight had made 1000:1), one run each on 4 s of Bandai walk: MPJPE-G 208.6 -> 98.9 mm with
+#:   the guard alone, -> 120.6 with w_joint alone, -> 37.0 with both (82.4 with seed 1); the body no
+#:   longer falls 0.4 m behind and turns 145 degrees mid-clip. On CMU 02_01 the guard alone changed
+#:   nothing (37.7) and both gave 46.7; on Bandai run both gave 72.6 (README, Accuracy). Guard rounds
+#:   are plain local searches: perturbed basin-hopping rounds never ended below the best point.
+#:   Not kept (Bandai walk, both on): kd 40 (111.6), w_smooth 1.0 (99.4), w_landmark 100 (42.2),
+#:   21-frame windows with 10 frames of look-ahead (60.6).
 PRESETS: dict[str, Settings] = {
     "paper": Settings(),
     "fast": Settings(window_steps=101, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0,
