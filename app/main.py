@@ -14,7 +14,7 @@ import threading
 import time
 from pathlib import Path
 
-from app.cli import add_arguments
+from app.cli_args import add_arguments
 from diffphy_core.errors import DiffPhyError, InputError
 from diffphy_core.session import SESSION_FILE, Session
 

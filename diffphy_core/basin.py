@@ -12,14 +12,22 @@ basin_steps = K takes one round.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Callable
+from typing import Callable, Protocol
 
 import numpy as np
 
 from .bfgs import bfgs_batched
 
-if TYPE_CHECKING:
-    from .optimize import Settings
+
+class Settings(Protocol):
+    """What basin hopping reads of the reconstruction settings (optimize.Settings has it all)."""
+
+    basin_steps: int  # local searches in all
+    basin_candidates: int  # searches per batched round (0 = auto)
+    line_search_trials: int  # trial step lengths per batched call (0 = auto)
+    iterations: int  # BFGS steps per search
+    max_line_search_evals: int  # evaluations without an accepted step that end a search
+    basin_temperature: float  # Metropolis temperature, relative to the current loss
 
 
 def metropolis_accept(f_new: float, f_cur: float, temperature: float, rng: np.random.Generator) -> bool:

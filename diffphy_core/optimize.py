@@ -28,14 +28,14 @@ from . import basin, quat, skeleton
 from .errors import Cancelled
 from .losses import LossWeights
 from .stitch import Checkpoint, OptimizeResult, Stitcher
-from .window_inputs import N_INIT, DecisionLayout, ModelConstants, WindowArgs
+from .window_inputs import N_INIT, DecisionLayout, ModelConstants, WindowArgs, WindowPlan
 
 if TYPE_CHECKING:
     import jax
     import mujoco
 
     from .body import BodyShape
-    from .pipeline import Setup
+    from .clip_setup import Setup
     from .sim import SimOptions
 
 
@@ -212,14 +212,6 @@ class Progress:
     best_loss: float  # best loss of this window so far
     qpos_frames: np.ndarray | None  # (T, 71) best motion so far for the whole clip (kinematic past it)
     elapsed_s: float = 0.0
-
-
-@dataclasses.dataclass
-class WindowPlan:
-    steps_per_frame: int
-    dt_s: float
-    frames: int  # F: frames per window after its first
-    starts: list[int]  # first frame of each window
 
 
 def plan_windows(n_frames: int, fps: float, settings: Settings) -> WindowPlan:

@@ -34,8 +34,8 @@ from .stitch import Stitcher
 from .window_inputs import WindowArgs
 
 if TYPE_CHECKING:
+    from .clip_setup import Setup
     from .optimize import WindowObjective
-    from .pipeline import Setup
     from .window_inputs import ModelConstants
 
 

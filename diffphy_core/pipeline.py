@@ -12,6 +12,7 @@ import numpy as np
 
 from . import body as body_mod
 from . import quat, retarget, skeleton
+from .clip_setup import Setup
 from .errors import InputError, NumericalError
 from .estimates import KinematicEstimates
 from .optimize import Checkpoint, Progress, Settings, optimize, plan_windows, run_fingerprint
@@ -22,27 +23,6 @@ if TYPE_CHECKING:
     from pathlib import Path
 
     from .optimize import WindowObjective
-
-
-@dataclasses.dataclass
-class Setup:
-    """Everything the optimiser needs, in the world frame (z up, metres)."""
-
-    fps: float
-    body: body_mod.BodyShape
-    scene: Scene
-    intrinsics: np.ndarray  # (4,) px
-    image_size: tuple[int, int]
-    kin_qpos_frames: np.ndarray  # (T, 71) retargeted kinematic poses, world
-    kin_qvel_frames: np.ndarray  # (T, 54) their finite-difference velocities
-    kin_landmarks_world: np.ndarray  # (T, 22, 3)
-    keypoints_2d: np.ndarray  # (T, 22, 2) px, NaN where undetected
-    confidence: np.ndarray  # (T, 22) in [0, 1]
-    bad_frames: np.ndarray  # (T,) bool: excluded from L_i and L_j
-
-    @property
-    def n_frames(self) -> int:
-        return int(self.kin_qpos_frames.shape[0])
 
 
 def lowest_surface_z(shape: body_mod.BodyShape, qpos: np.ndarray) -> np.ndarray:

@@ -47,8 +47,8 @@ from .errors import InputError
 if TYPE_CHECKING:
     from pathlib import Path
 
+    from .clip_setup import Setup
     from .estimates import KinematicEstimates
-    from .pipeline import Setup
 
 #: (a) a keypoint is off-image beyond this fraction of the image size past a border
 OFFSCREEN_MARGIN = 0.10

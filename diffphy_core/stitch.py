@@ -22,8 +22,8 @@ if TYPE_CHECKING:
     import jax
     import mujoco
 
-    from .optimize import WindowPlan
     from .sim import SimOptions
+    from .window_inputs import WindowPlan
 
 
 @dataclasses.dataclass(frozen=True)

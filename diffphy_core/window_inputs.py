@@ -96,3 +96,13 @@ class DecisionLayout:
         root rotation vector rad, joint rotation vectors rad (16 x 3); dv = qvel offsets."""
         xi = x[self.init_slice] * scale
         return xi[:N_DQ], xi[N_DQ:]
+
+
+@dataclasses.dataclass
+class WindowPlan:
+    """How a clip is cut into windows (optimize.plan_windows)."""
+
+    steps_per_frame: int
+    dt_s: float  # simulation step, s
+    frames: int  # F: frames per window after its first
+    starts: list[int]  # first frame of each window

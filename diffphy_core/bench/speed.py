@@ -18,10 +18,9 @@ from typing import TYPE_CHECKING, Callable, Iterable, Sequence
 import numpy as np
 
 if TYPE_CHECKING:
-    from ..optimize import WindowPlan
-    from ..pipeline import Setup
+    from ..clip_setup import Setup
     from ..sim import SimOptions
-    from ..window_inputs import WindowArgs
+    from ..window_inputs import WindowArgs, WindowPlan
 
 PAPER_LOSS_GRAD_S = 5.0
 
