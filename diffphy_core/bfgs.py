@@ -2,7 +2,7 @@
 
 The K searches run in lockstep: each round takes one BFGS step of every unfinished search, and the
 trial step lengths of all line searches go to the objective together, `trials` per search per
-call. On a GPU a batch of rows costs about as much as one row (DESIGN.md: latency-bound), so K
+call. On a GPU a batch of rows costs about as much as one row (docs/ARCHITECTURE.md: latency-bound), so K
 basin-hopping candidates with several trial points each take about as long as one search with one.
 
 Each search follows exactly the path it would take alone with one trial per call: its trial steps

@@ -2,7 +2,7 @@
 
 mujoco-mjx 3.17 (`mujoco/mjx/_src/solver.py::solve`) runs its outer Newton/CG loop in
 `jax.lax.while_loop` whenever `opt.iterations > 1`, and `jax.grad` cannot differentiate a
-while_loop. One iteration is differentiable but unstable for a human body (DESIGN.md: chattering
+while_loop. One iteration is differentiable but unstable for a human body (docs/ARCHITECTURE.md: chattering
 ankles, exploding gradients). So we give `solve` a `jax` whose `lax.while_loop` is MJX's own
 fixed-trip `_while_loop_scan` (a scan that turns into no-ops once the convergence test passes):
 the forward result is the stock one. This touches private MJX code, which is why pyproject pins

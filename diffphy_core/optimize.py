@@ -41,7 +41,7 @@ if TYPE_CHECKING:
 
 @dataclasses.dataclass
 class Settings:
-    """Reconstruction settings; defaults are the paper's (METHOD.md)."""
+    """Reconstruction settings; defaults are the paper's (docs/method.md; the presets below)."""
 
     window_steps: int = 960  # simulation steps per window (rounded down to whole frames)
     overlap_frames: int = 4  # look-ahead of each window past the next window's start

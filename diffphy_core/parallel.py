@@ -8,7 +8,7 @@ whose later windows drift from what was optimised (on the GPU, 4 s of Bandai wal
 steps: MPJPE-G 1117 mm, the body fell; README, GPU).
 
 On a CPU the sequential path (optimize.optimize) evaluates one window at a time; on a GPU the
-batch costs about as much as one window (DESIGN.md: latency-bound), so this is W times faster.
+batch costs about as much as one window (docs/ARCHITECTURE.md: latency-bound), so this is W times faster.
 """
 from __future__ import annotations
 

@@ -3,7 +3,7 @@ and a MuJoCo C replay that measures kinetics (torques, contact forces).
 
 PD control (paper §3.2): tau = kp * log(q^-1 ⊗ exp(q̂)) - kd * qdot per ball joint. The kd term is
 the joints' `damping`, which MuJoCo integrates implicitly (Euler with eulerdamp); explicit kd
-blows up within a few steps on the light hand/foot links (DESIGN.md). The kp term is computed in
+blows up within a few steps on the light hand/foot links (docs/ARCHITECTURE.md). The kp term is computed in
 JAX and written to qfrc_applied. No residual forces act on the root.
 """
 from __future__ import annotations
@@ -30,7 +30,7 @@ logging.getLogger("mujoco").setLevel(logging.ERROR)
 @dataclasses.dataclass(frozen=True)
 class SimOptions:
     """Simulation constants. Defaults: the paper's kp/kd and ground friction, MJX Newton solver
-    with up to 10 iterations (DESIGN.md: 1 iteration chatters; 4 left the demo window's solve
+    with up to 10 iterations (docs/ARCHITECTURE.md: 1 iteration chatters; 4 left the demo window's solve
     unconverged: its loss moved 1.1 % from 4 to 10 iterations and not at all from 10 to 30) and
     an implicit gradient through it."""
 
@@ -79,7 +79,7 @@ def build_spec(body: BodyShape, scene: Scene, options: SimOptions) -> mujoco.MjS
         # read by MJX's collision driver (top-k deepest of the candidate points)
         spec.add_numeric(name="max_contact_points", data=[float(options.max_contacts)])
     # the body collides with the world only (contype 1 / conaffinity 0 on capsules): the rest pose
-    # overlaps itself and self-collision made steps 4x slower in MJX (DESIGN.md)
+    # overlaps itself and self-collision made steps 4x slower in MJX (docs/ARCHITECTURE.md)
     # contact time constant at MuJoCo's stable minimum (2 steps, >= 4 ms): the default 20 ms lets an
     # impact sink 2-3 cm into the ground, 4 ms about 1 cm
     solref = [max(2 * options.dt_s, 0.004), 1.0]
