@@ -78,7 +78,7 @@ class FaultyObjective:
 
     def __init__(self, real, fault):
         self.real, self.fault = real, fault
-        self.n_vars, self.n_knot = real.n_vars, real.n_knot
+        self.n_vars, self.n_knot, self.layout = real.n_vars, real.n_knot, real.layout
         self.options, self.model = real.options, real.model
         self.evaluations = self.injected = 0
         self.points_finite: list[bool] = []  # was every point the optimiser asked about finite?

@@ -1,0 +1,123 @@
+"""Reconstruction settings: the `Settings` dataclass, the named presets (`paper`, `fast`) and the
+default one; every field is a CLI flag (commands/settings_args.py) and a studio field (app/panels.py)."""
+from __future__ import annotations
+
+import dataclasses
+
+from .losses import LossWeights
+
+#: window joins (Settings.join) and first guesses (Settings.first_guess)
+JOINS = ("continuous", "soft")
+FIRST_GUESSES = ("contact", "kinematic")
+
+
+@dataclasses.dataclass
+class Settings:
+    """Reconstruction settings; defaults are the paper's (docs/method.md; the presets below)."""
+
+    window_steps: int = 960  # simulation steps per window (rounded down to whole frames)
+    overlap_frames: int = 4  # look-ahead of each window past the next window's start
+    basin_steps: int = 5  # local searches per window (basin hopping)
+    iterations: int = 50  # BFGS iterations per local search
+    sim_dt_s: float = 0.001  # simulation step (adjusted so a frame is a whole number of steps)
+    kp: float = 200.0
+    kd: float = 5.0
+    w_root: float = 10.0
+    w_joint: float = 0.1
+    w_image: float = 0.01
+    w_limit: float = 0.01
+    w_slide: float = 0.0  # foot slide on the ground (losses.slide_loss; ours, 0 = the paper's loss)
+    w_smooth: float = 0.0  # smoothness of the PD-target offsets over frames (losses.smooth_loss; ours)
+    w_jerk: float = 0.0  # jerk of the simulated landmarks (losses.jerk_loss; ours)
+    w_root_vel: float = 0.0  # root velocity against the kinematic root's (losses.root_velocity_loss; ours)
+    w_landmark: float = 0.0  # world landmark positions against the kinematic ones (losses.landmark_loss; ours)
+    seed: int = 0
+    basin_stepsize_rad: float = 0.05  # std of the basin-hopping perturbation of the PD targets
+    basin_temperature: float = 0.05  # Metropolis temperature, relative to the current loss
+    # the perturbation of the PD targets is low-passed over frames (Gaussian, this sigma; 0 = white):
+    # white noise on 30 fps targets makes a stiff PD body jerk at every frame of a new start
+    basin_smooth_frames: float = 2.0
+    # local searches run together in one batched call per step (basin.basin_hopping): on a GPU K
+    # searches cost about one, so basin_steps = K takes the time of one search. 0 = auto: on a GPU
+    # every basin in one round with 2 trial step lengths per call, on a CPU one at a time (a batch
+    # costs its rows there)
+    basin_candidates: int = 0
+    line_search_trials: int = 0  # step lengths of each line search evaluated per batched call (0 = auto)
+    solver_iterations: int = 10  # Newton iterations of MJX's constraint solver per step, at most (sim.SimOptions)
+    max_line_search_evals: int = 20  # evaluations without an accepted BFGS step that end a local search
+    contact: str = "all"  # capsules that collide with the world: all, lower, feet (body.CONTACT_SETS)
+    dtype: str = "float64"  # precision of the simulated rollout (sim.SimOptions.dtype): float64 or float32
+    max_contacts: int = 0  # deepest contact points MJX keeps per step (sim.SimOptions.max_contacts; 0 = all)
+    # "sequential" (windows in order: one continuous simulation), "parallel" (all windows batched,
+    # joined at a penalty: the output jumps at joins), "auto" = sequential
+    mode: str = "auto"
+    # sequential mode, windows after the first: "continuous" starts each exactly at its predecessor's
+    # simulated state (one continuous simulation); "soft" frees that initial state, starting from the
+    # predecessor's, with the join penalty below on moving away from it (the paper's stitched
+    # windows: a window can correct the drift it inherits, at the price of a small jump at the join)
+    join: str = "continuous"
+    # first guess of each window's PD targets: "contact" adds the feed-forward offsets of a
+    # contact-aware inverse dynamics of the kinematic track (feedforward.py) to the kinematic
+    # targets; "kinematic" starts from the kinematic targets alone (the paper)
+    first_guess: str = "contact"
+    # start each window's PD targets, on the frames it shares with the previous window, from that
+    # window's solution (receding horizon) instead of the first guess
+    warm_start: bool = True
+    # fall guard: a window whose simulated root leaves the kinematic root by more than guard_root_m
+    # (m, at any of its frames) is searched again, up to guard_rounds more local searches of
+    # `iterations` BFGS steps from its best point, before the run moves on (0 = off, the paper)
+    guard_root_m: float = 0.0
+    guard_rounds: int = 0
+
+    def weights(self) -> LossWeights:
+        return LossWeights(self.w_root, self.w_joint, self.w_image, self.w_limit, self.w_slide, self.w_smooth, self.w_jerk,
+                           self.w_root_vel, self.w_landmark)
+
+
+#: named settings. "paper": the paper's constants (1 ms steps, 960-step windows, 5 basins x 50
+#: BFGS iterations, kp 200 / kd 5; hours per clip on a 2-core CPU). "fast": 5 ms steps, ~0.5 s
+#: windows, 2 x 15, PD gains five times stiffer, a 10x root weight and soft joins. Each measured on
+#: clean mocap (bench accuracy, 2-core CPU; README, Accuracy):
+#: - kp 1000 / kd 20: with the paper's kp 200 the stance leg sags under body weight (100 N m is
+#:   0.5 rad of tracking error) and the body falls within a window; on 1 s of CMU walk the first
+#:   window's loss after 5 BFGS steps was 9.8 with kp 200 and 1.0 with kp 1000.
+#: - soft joins: on 1.83 s of CMU walk (1 s windows) MPJPE-G 186.6 -> 149.9 mm against continuous.
+#: - 101-step windows (14 frames, 0.47 s at 30 fps) instead of 203: the body has half as long to
+#:   drift from the mocap before the next window re-anchors it; same clip 149.9 -> 62.1 mm, in
+#:   about the same time.
+#: - w_root 100 instead of the paper's 10: the 2D term (px^2 x 0.01) otherwise outweighs a
+#:   decimetre of root error; 62.1 -> 38.5 mm there, and 689.2 -> 47.2 mm on 4 s of Bandai walk
+#:   (where 203-step windows let the body fall). TV and foot skate stayed above the input's.
+#: - continuous joins (one simulation, no re-anchoring) with the terms below, measured one run
+#:   each on clean CMU 02_01 walk (1.83 s) unless said (README, Accuracy):
+#:   - w_slide 1000: foot skate (paper, 5 mm band) 23.6 -> 0.0 %;
+#:   - w_smooth 0.1 with it: TV 0.441 -> 0.340, MPJPE-G 38.1 -> 34.3 mm (w_smooth 1.0: 44.5 mm, TV 0.375);
+#:   - w_root_vel 10, on 2.5 s of Bandai walk: mean root error 192 -> 51 mm, TV 0.87 -> 0.41 (the
+#:     body had been handed on from window to window with too much speed and walked ahead);
+#:   - w_jerk 10 with the three above: TV 0.413 -> 0.298 (kinematics 0.286), foot skate 0.0 -> 1.8 %,
+#:     MPJPE-G 30.4 -> 31.5 mm.
+#: - the fall guard (5 cm) and w_joint 1.0 (the paper's 100:1 ratio of w_r to w_j, which the 10x
+#:   root weight had made 1000:1), one run each on 4 s of Bandai walk: MPJPE-G 208.6 -> 98.9 mm with
+#:   the guard alone, -> 120.6 with w_joint alone, -> 37.0 with both (82.4 with seed 1); the body no
+#:   longer falls 0.4 m behind and turns 145 degrees mid-clip. On CMU 02_01 the guard alone changed
+#:   nothing (37.7) and both gave 46.7; on Bandai run both gave 72.6 (README, Accuracy). Guard rounds
+#:   are plain local searches: perturbed basin-hopping rounds never ended below the best point.
+#:   Not kept (Bandai walk, both on): kd 40 (111.6), w_smooth 1.0 (99.4), w_landmark 100 (42.2),
+#:   21-frame windows with 10 frames of look-ahead (60.6).
+PRESETS: dict[str, Settings] = {
+    "paper": Settings(),
+    "fast": Settings(window_steps=101, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0,
+                     w_root=100.0, w_joint=1.0, w_slide=1000.0, w_smooth=0.1, w_root_vel=10.0, w_jerk=10.0,
+                     guard_root_m=0.05, guard_rounds=4),
+}
+#: what `diffphy reconstruct`, the studio and the benches use unless told otherwise: the paper's
+#: constants take hours per clip on a CPU, and on the clean accuracy bench "fast" was also the more
+#: accurate (README, Accuracy)
+DEFAULT_PRESET = "fast"
+
+
+def settings_with(overrides: dict | None = None, preset: str = DEFAULT_PRESET) -> Settings:
+    """The preset's Settings with the given fields replaced; unknown names are ignored (a project
+    saved by another version may hold fields this one lacks)."""
+    names = {f.name for f in dataclasses.fields(Settings)}
+    return dataclasses.replace(PRESETS[preset], **{k: v for k, v in (overrides or {}).items() if k in names})
