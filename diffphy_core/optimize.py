@@ -24,29 +24,33 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from . import basin, quat, skeleton
+from . import basin, skeleton
 from .errors import Cancelled
+
+# the compiled window objective lives in kernel.py; optimize hands its names on (parallel, the
+# benches and the tests reach them here)
+from .kernel import (  # noqa: F401
+    JOIN_POSE_WEIGHT,
+    JOIN_VEL_WEIGHT,
+    WindowKernel,
+    WindowObjective,
+    cached_objective,
+    sim_options,
+    window_kernel,
+)
 
 # Settings and the presets live in settings.py; optimize hands them on, so `optimize.Settings`,
 # `optimize.PRESETS` keep working for the CLI, the studio and scripts written against them
 from .settings import DEFAULT_PRESET, FIRST_GUESSES, JOINS, PRESETS, Settings, settings_with  # noqa: F401
 from .stitch import Checkpoint, OptimizeResult, Stitcher
-from .window_inputs import N_INIT, DecisionLayout, ModelConstants, WindowArgs, WindowPlan
+from .window_inputs import N_INIT, DecisionLayout, WindowArgs, WindowPlan
 
 if TYPE_CHECKING:
-    import jax
     import mujoco
 
-    from .body import BodyShape
     from .clip_setup import Setup
-    from .sim import SimOptions
 
 
-#: the join penalty (soft joins; parallel mode): JOIN_POSE_WEIGHT per m^2 of root position and
-#: rad^2 of rotation, JOIN_VEL_WEIGHT per (m/s)^2 and (rad/s)^2 of velocity, between a window's
-#: initial state and its predecessor's state at the join
-JOIN_POSE_WEIGHT = 100.0
-JOIN_VEL_WEIGHT = 0.01
 
 
 def first_guess_knots(setup: Setup, settings: Settings, model: mujoco.MjModel) -> np.ndarray:
@@ -113,236 +117,6 @@ def plan_windows(n_frames: int, fps: float, settings: Settings) -> WindowPlan:
     if starts[-1] + F < n_frames - 1:
         starts.append(n_frames - 1 - F)
     return WindowPlan(n, dt, F, starts)
-
-
-class WindowKernel:
-    """The jitted loss + gradient of one window layout, shared by every setup whose model has the
-    same structure (joints, capsules, boxes) under the same settings.
-
-    What depends on the person and the camera (the MJX model's numbers: capsule sizes, masses,
-    inertias; bone and landmark offsets; camera pose and intrinsics) is an argument, `consts`, not
-    a constant baked into the program: a new clip reuses the compiled code in memory, and its
-    program text, hence its persistent-cache key, is the same as the last clip's.
-
-    loss_fn(x (n_vars,), args: WindowArgs, consts: ModelConstants) -> (loss, aux); x is laid out
-    as `layout` (window_inputs.DecisionLayout) says."""
-
-    def __init__(self, model: mujoco.MjModel, options: SimOptions, settings: Settings, plan: WindowPlan) -> None:
-        import jax
-        import jax.numpy as jnp
-
-        from . import body as body_mod
-        from . import losses, sim
-
-        jax.config.update("jax_enable_x64", True)
-        self.options, self.plan = options, plan
-        self.rollout = sim.MjxRollout(model, options)
-        self.treedef = jax.tree_util.tree_structure(self.rollout.mx)
-        F, n = plan.frames, plan.steps_per_frame
-        self.layout = layout = DecisionLayout(F)
-        self.n_knot, self.n_vars = layout.n_knot, layout.n_vars
-        limits = jnp.asarray(skeleton.joint_limits_array())
-        w = settings.weights()
-
-        def window_loss(x, args: WindowArgs, consts: ModelConstants):
-            base_q0, base_v0, kin_q, mask = args.base_q0, args.base_v0, args.kin_q, args.mask
-            foot_body, foot_fromto, foot_radius = consts.foot_body, consts.foot_fromto_m, consts.foot_radius_m
-            xk = layout.knots(x)
-            dq, dv = layout.initial_offsets(x, args.free_init)
-            b_pos, b_rot, b_joints = skeleton.split_qpos(base_q0)
-            q0 = jnp.concatenate([
-                b_pos + dq[:3],
-                quat.mul(b_rot, quat.exp(dq[3:6])),
-                quat.mul(b_joints, quat.exp(dq[6:].reshape(16, 3))).reshape(-1)])
-            v0 = base_v0 + dv
-            k_pos, k_rot, k_joints = skeleton.split_qpos(kin_q)  # (F+1, 3), (F+1, 4), (F+1, 16, 4)
-            knots = quat.log(k_joints) + xk
-            u = sim.interpolate_knots(knots, n)
-            qp, qv = self.rollout.rollout(q0, v0, u, consts.mx)
-            qf = jnp.concatenate([q0[None], qp[n - 1:: n]], 0)
-            vf = jnp.concatenate([v0[None], qv[n - 1:: n]], 0)
-            s_pos, s_rot, jq = skeleton.split_qpos(qf)
-            shape = _Offsets(consts.offsets_m, consts.landmark_offsets_m)
-            bpos, bquat, lm = body_mod.forward_kinematics(shape, s_pos, s_rot, jq)
-            rot_sim = jnp.concatenate([s_rot[:, None], jq], 1)
-            rot_kin = jnp.concatenate([k_rot[:, None], k_joints], 1)
-            terms = {
-                "root": losses.root_loss(s_pos, k_pos),
-                "joint": losses.joint_loss(rot_sim, rot_kin, mask),
-                "image": losses.image_loss(lm, args.keypoints_2d, args.confidence, mask, consts.camera_from_world,
-                                           consts.intrinsics),
-                "limit": losses.limit_loss(jq, limits),
-            }
-            if w.slide:
-                ends = jnp.stack([bpos[:, foot_body] + quat.rotate(bquat[:, foot_body], foot_fromto[:, :3]),
-                                  bpos[:, foot_body] + quat.rotate(bquat[:, foot_body], foot_fromto[:, 3:])], 2)
-                ends = ends - jnp.stack([jnp.zeros_like(foot_radius)] * 2 + [foot_radius], -1)[None, :, None]
-                terms["slide"] = losses.slide_loss(ends.reshape(F + 1, -1, 3))
-            if w.smooth:
-                terms["smooth"] = losses.smooth_loss(xk)
-            if w.jerk:
-                terms["jerk"] = losses.jerk_loss(lm)
-            if w.landmark:
-                lm_kin = body_mod.forward_kinematics(shape, k_pos, k_rot, k_joints)[2]
-                terms["landmark"] = losses.landmark_loss(lm, lm_kin, mask)
-            if w.root_vel:
-                v_kin = losses.kinematic_root_velocity(k_pos, n * plan.dt_s)
-                terms["root_vel"] = losses.root_velocity_loss(vf[:, :3], v_kin)
-            q_before = jnp.concatenate([q0[None], qp[:-1]], 0)
-            v_before = jnp.concatenate([v0[None], qv[:-1]], 0)
-            # soft join: moving the initial state off the predecessor's costs (0 in the first window)
-            join = JOIN_POSE_WEIGHT * jnp.sum(dq ** 2) + JOIN_VEL_WEIGHT * jnp.sum(dv ** 2)
-            return losses.total_loss(terms, w) + args.join_weight * join, (qf, vf, terms, u, q_before, v_before)
-
-        self.loss_fn = window_loss
-        self.vg = jax.jit(jax.value_and_grad(window_loss, has_aux=True))
-        self.fwd = jax.jit(window_loss)
-        self.simulate = jax.jit(self.rollout.rollout)
-        self.batched_vg = None
-        self.rows_vg = None
-        self.joints: dict = {}  # parallel.JointObjective per window layout
-
-    def model_constants(self, model: mujoco.MjModel, setup: Setup) -> ModelConstants | None:
-        """The ModelConstants of a model of this structure and its setup; None if the structure differs."""
-        import jax
-        import jax.numpy as jnp
-        from mujoco import mjx
-
-        from . import sim
-
-        mx = mjx.put_model(model)
-        # MJX keeps geom bounding radii for height fields as static (trace-time) data; with no height
-        # field they are never read, and taking the template's keeps the program the same
-        mx = mx.replace(_impl=mx._impl.replace(geom_rbound_hfield=self.rollout.mx._impl.geom_rbound_hfield))
-        if np.dtype(self.options.dtype) != np.float64:
-            mx = sim._cast_floats(mx, np.dtype(self.options.dtype))
-        if jax.tree_util.tree_structure(mx) != self.treedef:
-            return None
-        feet = self.foot_capsules(setup.body)
-        return ModelConstants(
-            mx=mx, offsets_m=jnp.asarray(setup.body.offsets_m), landmark_offsets_m=jnp.asarray(setup.body.landmark_offsets_m),
-            camera_from_world=jnp.asarray(setup.scene.camera_from_world), intrinsics=jnp.asarray(setup.intrinsics),
-            foot_body=jnp.asarray(np.asarray(setup.body.capsule_body)[feet]),
-            foot_fromto_m=jnp.asarray(np.asarray(setup.body.capsule_fromto_m)[feet]),
-            foot_radius_m=jnp.asarray(np.asarray(setup.body.capsule_radius_m)[feet]))
-
-    @staticmethod
-    def foot_capsules(shape: BodyShape) -> np.ndarray:
-        """Indices of the foot capsules (the l_ankle / r_ankle bodies'), the points of L_s."""
-        ids = [skeleton.BODIES.index(b) for b in ("l_ankle", "r_ankle")]
-        return np.flatnonzero(np.isin(np.asarray(shape.capsule_body), ids))
-
-
-@dataclasses.dataclass
-class _Offsets:
-    """What body.forward_kinematics reads of a BodyShape, as traced arrays."""
-
-    offsets_m: object
-    landmark_offsets_m: object
-
-
-_KERNELS: list = []
-
-
-def window_kernel(model: mujoco.MjModel, options: SimOptions, setup: Setup, settings: Settings,
-                  plan: WindowPlan) -> tuple[WindowKernel, ModelConstants]:
-    """(kernel, consts): a compiled WindowKernel that fits this model (made if none does) and the
-    model's and setup's constants for it."""
-    key = (options, settings.weights(), plan.frames, plan.steps_per_frame)
-    for k_key, kernel in _KERNELS:
-        if k_key == key:
-            consts = kernel.model_constants(model, setup)
-            if consts is not None:
-                return kernel, consts
-    kernel = WindowKernel(model, options, settings, plan)
-    while len(_KERNELS) >= 4:
-        _KERNELS.pop(0)
-    _KERNELS.append((key, kernel))
-    return kernel, kernel.model_constants(model, setup)
-
-
-def sim_options(settings: Settings, plan: WindowPlan) -> SimOptions:
-    """The simulation options of a run: the plan's step and the settings' gains and speed knobs."""
-    from . import sim
-
-    return sim.SimOptions(dt_s=plan.dt_s, kp=settings.kp, kd=settings.kd, solver_iterations=settings.solver_iterations,
-                          contact=settings.contact, dtype=settings.dtype, max_contacts=settings.max_contacts)
-
-
-class WindowObjective:
-    """Loss + gradient of one window of this setup; reused for every window of a clip (same shapes).
-    The compiled code is a shared WindowKernel; options overrides the SimOptions that the settings
-    give (the speed benchmark's knobs)."""
-
-    def __init__(self, setup: Setup, settings: Settings, plan: WindowPlan, options: SimOptions | None = None) -> None:
-        from . import sim
-
-        self.setup, self.settings, self.plan = setup, settings, plan
-        self.options = options or sim_options(settings, plan)
-        self.model = sim.build_model(setup.body, setup.scene, self.options)
-        self.kernel, self.consts = window_kernel(self.model, self.options, setup, settings, plan)
-        self.layout = self.kernel.layout
-        self.n_knot, self.n_vars = self.layout.n_knot, self.layout.n_vars
-
-    def value_and_grad_rows(self, X: np.ndarray, args: WindowArgs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Loss, gradient and per-frame states at M points of one window (vmap, args shared):
-        X (M, n_vars) -> (f (M,), g (M, n_vars), qpos_frames (M, F+1, 71)), numpy. A new M
-        compiles anew, so callers keep M fixed (basin.batch_rows)."""
-        import jax
-
-        k = self.kernel
-        if k.rows_vg is None:
-            def one(x, args, consts):
-                (f, aux), g = jax.value_and_grad(k.loss_fn, has_aux=True)(x, args, consts)
-                return f, g, aux[0]
-
-            k.rows_vg = jax.jit(jax.vmap(one, in_axes=(0, None, None)))
-        f, g, qf = k.rows_vg(X, args, self.consts)
-        return np.asarray(f), np.asarray(g), np.asarray(qf)
-
-    def batched_value_and_grad(self, X: np.ndarray, batched_args: WindowArgs) -> tuple[jax.Array, jax.Array]:
-        """Loss and gradient of B independent problems at once (vmap): X (B, n_vars), every field of
-        batched_args with a leading B axis. Returns (f (B,), g (B, n_vars)); the aux rollouts stay
-        on the device."""
-        import jax
-
-        k = self.kernel
-        if k.batched_vg is None:
-            k.batched_vg = jax.jit(jax.vmap(jax.value_and_grad(lambda x, a, c: k.loss_fn(x, a, c)[0]),
-                                            in_axes=(0, 0, None)))
-        return k.batched_vg(X, batched_args, self.consts)
-
-    def simulate(self, qpos0: np.ndarray, qvel0: np.ndarray, targets: np.ndarray) -> tuple[jax.Array, jax.Array]:
-        """This setup's PD rollout (sim.MjxRollout.rollout), jitted: (S, 71), (S, 54) after each step."""
-        return self.kernel.simulate(qpos0, qvel0, targets, self.consts.mx)
-
-    def value_and_grad(self, x: np.ndarray, args: WindowArgs) -> tuple[float, np.ndarray, tuple]:
-        (f, aux), g = self.kernel.vg(x, args, self.consts)
-        return float(f), np.asarray(g), aux
-
-    def value(self, x: np.ndarray, args: WindowArgs) -> tuple[float, tuple]:
-        f, aux = self.kernel.fwd(x, args, self.consts)
-        return float(f), aux
-
-
-_OBJECTIVES: dict = {}
-
-
-def cached_objective(setup: Setup, settings: Settings, plan: WindowPlan) -> WindowObjective:
-    """A compiled WindowObjective for this body, scene, camera and settings, reused within the
-    process (the studio's second run, the next clip of a batch with the same body); the persistent
-    JAX cache serves repeats across processes."""
-    compile_fields = (settings.kp, settings.kd, settings.w_root, settings.w_joint, settings.w_image,
-                      settings.w_limit, settings.w_slide, settings.w_smooth, settings.w_jerk, settings.w_root_vel, settings.w_landmark,
-                      settings.solver_iterations, settings.contact, settings.dtype,
-                      settings.max_contacts)
-    key = (setup.body.to_json(), setup.scene.to_json(), tuple(np.asarray(setup.intrinsics).tolist()),
-           compile_fields, plan.frames, plan.steps_per_frame, plan.dt_s)
-    if key not in _OBJECTIVES:
-        while len(_OBJECTIVES) >= 4:
-            _OBJECTIVES.pop(next(iter(_OBJECTIVES)))
-        _OBJECTIVES[key] = WindowObjective(setup, settings, plan)
-    return _OBJECTIVES[key]
 
 
 def _single(obj: WindowObjective, x, args):
