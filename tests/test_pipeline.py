@@ -5,6 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from diffphy_core import kernel as kernel_mod
 from diffphy_core import metrics, optimize, pipeline
 from diffphy_core.errors import InputError
 
@@ -280,14 +281,14 @@ def test_a_new_body_reuses_the_compiled_kernel_and_scores_as_if_compiled_for_it(
     assert lowered[0] == lowered[1]
     f_shared, g_shared, _ = shared.value_and_grad(x, args)
     f_first, _, _ = tiny_objective.value_and_grad(x, args)
-    kernels = list(optimize._KERNELS)
-    optimize._KERNELS.clear()
+    kernels = list(kernel_mod._KERNELS)
+    kernel_mod._KERNELS.clear()
     try:
         alone = optimize.WindowObjective(other, tiny_settings, plan)
         assert alone.kernel is not tiny_objective.kernel
         f_alone, g_alone, _ = alone.value_and_grad(x, args)
     finally:
-        optimize._KERNELS[:] = kernels
+        kernel_mod._KERNELS[:] = kernels
     assert abs(f_shared - f_first) > 1e-3 * abs(f_first)  # the body does change the loss
     assert abs(f_shared - f_alone) <= 1e-10 * abs(f_alone)
     np.testing.assert_allclose(g_shared, g_alone, rtol=1e-8, atol=1e-10 * np.abs(g_alone).max())

@@ -26,6 +26,7 @@ import numpy as np
 import pytest
 from test_studio_app import make_clip  # pytest puts tests/ on sys.path
 
+from diffphy_core import kernel as kernel_mod
 from diffphy_core import optimize
 
 pytestmark = pytest.mark.slow
@@ -289,7 +290,7 @@ def test_memory_stays_flat_over_20_reconstructions(studio):
         times.append(time.time() - t0)
         assert st.ui.run.error is None, st.ui.run.error
         if i == 0:
-            objectives = set(optimize._OBJECTIVES)
+            objectives = set(kernel_mod._OBJECTIVES)
         gc.collect()
         rss.append(_rss_mb())
         heap.append(tracemalloc.get_traced_memory()[0] / 1e6 if tracemalloc.is_tracing() else np.nan)
@@ -307,7 +308,7 @@ def test_memory_stays_flat_over_20_reconstructions(studio):
     assert heap[-1] - heap[4] < HEAP_GROWTH_MB, heap
     assert _live(ReconstructionResult) <= 2
     assert _live(Tracks) <= 3  # shown + the streamed copy being replaced + the main loop's
-    assert set(optimize._OBJECTIVES) == objectives and len(st.session.listeners) == 1
+    assert set(kernel_mod._OBJECTIVES) == objectives and len(st.session.listeners) == 1
     assert not [t for t in threading.enumerate() if t.name == "reconstruct" and t.is_alive()]
     print(f"live: results {_live(ReconstructionResult)}, tracks {_live(Tracks)}, "
           f"loss history {len(st.ui.run.loss_history)}, undo {len(st.session._undo)}")
