@@ -338,10 +338,15 @@ def test_timeline_follows_the_run_until_the_user_moves_it(studio, page, monkeypa
 def test_advanced_fields_are_labelled_and_choices_are_dropdowns(studio, page):
     st, _ = studio
     _tab(page, "Reconstruct")
-    page.get_by_text("Advanced", exact=True).first.click()
-    time.sleep(0.5)
     from app import panels
 
+    # open the folder (an earlier test of the process may have left it open: click until it shows)
+    first = page.get_by_label(next(iter(panels.ADVANCED_FIELDS.values()))[0], exact=True).first
+    for _ in range(3):
+        if first.is_visible():
+            break
+        page.get_by_text("Advanced", exact=True).first.click()
+        time.sleep(0.5)
     for label, *_rest in panels.ADVANCED_FIELDS.values():
         assert page.get_by_label(label, exact=True).first.is_visible(), label
     assert not page.get_by_text("w_root", exact=True).first.is_visible()
