@@ -340,13 +340,12 @@ def test_advanced_fields_are_labelled_and_choices_are_dropdowns(studio, page):
     _tab(page, "Reconstruct")
     from app import panels
 
-    # open the folder (an earlier test of the process may have left it open: click until it shows)
+    # open the folder and wait for its animation: on a loaded machine 0.5 s was not enough
+    page.get_by_text("Advanced", exact=True).first.click()
     first = page.get_by_label(next(iter(panels.ADVANCED_FIELDS.values()))[0], exact=True).first
-    for _ in range(3):
-        if first.is_visible():
-            break
-        page.get_by_text("Advanced", exact=True).first.click()
-        time.sleep(0.5)
+    first.wait_for(state="visible", timeout=15000)
+    page.get_by_label("Window join", exact=True).wait_for(state="visible", timeout=15000)
+    time.sleep(1.0)  # the folder's expand animation settles
     for label, *_rest in panels.ADVANCED_FIELDS.values():
         assert page.get_by_label(label, exact=True).first.is_visible(), label
     assert not page.get_by_text("w_root", exact=True).first.is_visible()
