@@ -231,7 +231,7 @@ def _solve_window(obj: WindowObjective, setup, settings: Settings, plan: WindowP
 
     def perturb(x, rng):
         x = x.copy()
-        x[layout.knot_slice] += smooth_noise(rng, plan.frames + 1, 48, settings.basin_stepsize_rad,
+        x[layout.knot_slice] += smooth_noise(rng, plan.frames + 1, 3 * skeleton.N_JOINTS, settings.basin_stepsize_rad,
                                              settings.basin_smooth_frames).reshape(-1)
         if free:
             x[layout.init_slice] += rng.normal(0, 0.1 * settings.basin_stepsize_rad, N_INIT)
