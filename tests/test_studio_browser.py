@@ -593,8 +593,11 @@ def test_time_range_run_and_cancel_within_a_second(studio, page, monkeypatch):
     _wait(lambda: at_boundary.is_set(), 300, "the end of window 0", poll_s=0.2)
     latencies["window boundary"] = _cancel_and_time(page, st, clock)
     assert st.ui.run.cancelled and st.tracks.result is complete
-    # a cancel while the run evaluates (past its compile)
+    # a cancel while the run evaluates (past its compile). A budget this run cannot spend before
+    # the click arrives: with 3 iterations it could end "done" first on a fast CI runner (the
+    # iteration count is a Python loop bound, so no new compile)
     (st.session.folder / "results" / "checkpoint.npz").unlink(missing_ok=True)
+    st.session.set_settings(basin_steps=3, iterations=200)
     page.get_by_role("button", name="Reconstruct").first.click()
     _wait(lambda: st.ui.run.running and st.ui.run.updates >= 2, 300, "two evaluations", poll_s=0.05)
     latencies["evaluating"] = _cancel_and_time(page, st, clock)
@@ -615,6 +618,7 @@ def test_time_range_run_and_cancel_within_a_second(studio, page, monkeypatch):
     assert page.get_by_text("frames 2–9").first.is_visible()
     _shot(page, "11_cancelled_keeps_complete")
     st.panels.range_from.value, st.panels.range_to.value = 0, N_FRAMES - 1
+    st.session.set_settings(basin_steps=1, iterations=3)
 
 
 def test_the_builtin_demo_opens(studio, browser_context):
