@@ -98,8 +98,7 @@ class WindowKernel:
                 lm_kin = body_mod.forward_kinematics(shape, k_pos, k_rot, k_joints)[2]
                 terms["landmark"] = losses.landmark_loss(lm, lm_kin, mask)
             if w.root_vel:
-                v_kin = losses.kinematic_root_velocity(k_pos, n * plan.dt_s)
-                terms["root_vel"] = losses.root_velocity_loss(vf[:, :3], v_kin)
+                terms["root_vel"] = losses.root_velocity_loss(s_pos, k_pos, n * plan.dt_s)
             q_before = jnp.concatenate([q0[None], qp[:-1]], 0)
             v_before = jnp.concatenate([v0[None], qv[:-1]], 0)
             # soft join: moving the initial state off the predecessor's costs (0 in the first window)

@@ -91,30 +91,36 @@ def smooth_loss(knot_offsets_rad: ArrayLike) -> jax.Array:
     return jnp.mean(jnp.sum(a * a, axis=(-1, -2)))
 
 
-#: half the span (s) of the central differences that give the kinematic root's velocity: 2 frames
-#: at 30 fps, 4 at 60
+#: half the span (s) of the central differences that give a root velocity (L_rv): 2 frames at
+#: 30 fps, 4 at 60
 ROOT_VEL_HALF_SPAN_S = 2.0 / 30.0
 
 
-def kinematic_root_velocity(root_kin_m: ArrayLike, frame_dt_s: float, half_span: int | None = None) -> jax.Array:
-    """(F, 3) m/s: central differences of the kinematic root (F, 3) over +-half_span frames
-    (default ROOT_VEL_HALF_SPAN_S; shorter at the window's ends): a longer span than one frame
-    keeps estimator jitter (a 12 mm error is 0.36 m/s at 30 fps over one frame) out of the velocity
-    the simulation should match."""
+def frame_root_velocity(root_m: ArrayLike, frame_dt_s: float, half_span: int | None = None) -> jax.Array:
+    """(F, 3) m/s: central differences of a root track (F, 3) (m, one row per frame) over
+    +-half_span frames (default ROOT_VEL_HALF_SPAN_S; shorter at the window's ends). A longer span
+    than one frame keeps estimator jitter (a 12 mm error is 0.36 m/s at 30 fps over one frame) out
+    of the kinematic velocity; L_rv takes the simulated root's velocity the same way."""
     if half_span is None:
         half_span = max(1, int(round(ROOT_VEL_HALF_SPAN_S / frame_dt_s)))
-    F = root_kin_m.shape[0]
+    F = root_m.shape[0]
     t = jnp.arange(F)
     hi = jnp.minimum(t + half_span, F - 1)
     lo = jnp.maximum(t - half_span, 0)
-    return (root_kin_m[hi] - root_kin_m[lo]) / ((hi - lo)[:, None] * frame_dt_s)
+    return (root_m[hi] - root_m[lo]) / ((hi - lo)[:, None] * frame_dt_s)
 
 
-def root_velocity_loss(root_vel_sim: ArrayLike, root_vel_kin: ArrayLike) -> jax.Array:
-    """L_rv: mean over frames of |v - v̄|^2 ((m/s)^2) of the simulated root's linear velocity (F, 3)
-    against the kinematic one (F, 3). Matching the position alone lets a window hand the next one a
-    body that is on track but moving too fast; the next window inherits the momentum."""
-    return jnp.mean(jnp.sum((root_vel_sim - root_vel_kin) ** 2, -1))
+def root_velocity_loss(root_sim_m: ArrayLike, root_kin_m: ArrayLike, frame_dt_s: float) -> jax.Array:
+    """L_rv: mean over frames of |v - v̄|^2 ((m/s)^2), v and v̄ the frame_root_velocity of the
+    simulated and the kinematic root (F, 3) (m). Matching the position alone lets a window hand the
+    next one a body that is on track but moving too fast; the next window inherits the momentum.
+
+    Both velocities are differences of frame positions: the simulated root's velocity at an
+    instant carries the stance leg's impacts, which a frame-rate track cannot show. Compared at
+    the instant, that mismatch was 0.54 of the 0.83 left after 28 BFGS steps in the first window of
+    Bandai walk, and the search spent itself on it (docs/method.md, L_rv)."""
+    return jnp.mean(jnp.sum((frame_root_velocity(root_sim_m, frame_dt_s) - frame_root_velocity(root_kin_m, frame_dt_s)) ** 2,
+                            -1))
 
 
 def landmark_loss(landmarks_sim_m: ArrayLike, landmarks_kin_m: ArrayLike, frame_mask: ArrayLike) -> jax.Array:

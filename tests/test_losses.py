@@ -52,3 +52,18 @@ def test_total_loss_uses_paper_weights():
     assert (w.root, w.joint, w.image, w.limit) == (10.0, 0.1, 0.01, 0.01)
     t = {"root": 1.0, "joint": 2.0, "image": 3.0, "limit": 4.0}
     assert np.isclose(float(losses.total_loss(t, w)), 10 + 0.2 + 0.03 + 0.04)
+
+
+def test_root_velocity_loss_compares_frame_differences_not_instants():
+    """L_rv on a hand-made case: at 10 fps (half span 1 frame) a root moving 1 m/s along x against
+    a kinematic root moving 1 m/s along x with a 5 cm sidestep at frame 2. Central differences of
+    the sidestep: frame 1 sees +0.05 m over 0.2 s (0.25 m/s in y), frame 3 sees -0.25 m/s, frame 2
+    none; the ends (one-sided over 0.1 s) none. Mean over 5 frames of |dv|^2 = 2 * 0.0625 / 5."""
+    t = np.arange(5) * 0.1
+    sim = np.stack([t, 0 * t, 0 * t], 1)
+    kin = sim.copy()
+    kin[2, 1] = 0.05
+    got = float(losses.root_velocity_loss(jnp.asarray(sim), jnp.asarray(kin), 0.1))
+    np.testing.assert_allclose(got, 2 * 0.25 ** 2 / 5, rtol=1e-12)
+    # the same track shifted in space has no velocity error
+    assert float(losses.root_velocity_loss(jnp.asarray(sim + 0.3), jnp.asarray(sim), 0.1)) < 1e-28
