@@ -102,13 +102,20 @@ class Settings:
 #:   longer falls 0.4 m behind and turns 145 degrees mid-clip. On CMU 02_01 the guard alone changed
 #:   nothing (37.7) and both gave 46.7; on Bandai run both gave 72.6 (README, Accuracy). Guard rounds
 #:   are plain local searches: perturbed basin-hopping rounds never ended below the best point.
-#:   Not kept (Bandai walk, both on): kd 40 (111.6), w_smooth 1.0 (99.4), w_landmark 100 (42.2),
-#:   21-frame windows with 10 frames of look-ahead (60.6).
+#:   Not kept (Bandai walk, both on): kd 40 (111.6), w_smooth 1.0 (99.4), 21-frame windows with
+#:   10 frames of look-ahead (60.6).
+#: - L_rv from frame differences of the simulated root (losses.root_velocity_loss) and then
+#:   w_landmark 100 (L_p, world landmark positions: root orientation is 1 of 17 rotations in the
+#:   unsquared L_j, so a 30 degree lean of the trunk cost almost nothing; on 2 s of Bandai run the
+#:   trunk leaned 30 degrees off the mocap), one run each on 1.83 s CMU walk / 2 s Bandai run / 2 s
+#:   Bandai walk: MPJPE-G 43.2 / 87.6 / 53.5 -> 27.6 / 34.7 / 39.6 -> 26.1 / 25.0 / 32.5 mm; TV
+#:   0.353 / 0.435 / 0.350 -> 0.409 / 0.431 / 0.295. (Before the L_rv change w_landmark 100 gave 42.2
+#:   against 37.0 mm on 4 s of Bandai walk.)
 PRESETS: dict[str, Settings] = {
     "paper": Settings(),
     "fast": Settings(window_steps=101, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0,
                      w_root=100.0, w_joint=1.0, w_slide=1000.0, w_smooth=0.1, w_root_vel=10.0, w_jerk=10.0,
-                     guard_root_m=0.05, guard_rounds=4),
+                     w_landmark=100.0, guard_root_m=0.05, guard_rounds=4),
 }
 #: what `diffphy reconstruct`, the studio and the benches use unless told otherwise: the paper's
 #: constants take hours per clip on a CPU, and on the clean accuracy bench "fast" was also the more
