@@ -16,7 +16,8 @@ ADVANCED_FIELDS = {
     "window_steps": ("Window length (sim steps)", 10, 10,
                      "simulation steps per optimised window, rounded down to whole video frames; shorter windows "
                      "re-anchor the body to the kinematic track more often"),
-    "overlap_frames": ("Window overlap (frames)", 1, 0, "frames each window looks ahead past the next window's start"),
+    "lookahead_s": ("Window look-ahead (s)", 0.01, 0.0,
+                    "seconds each window looks ahead past the next window's start (rounded to whole frames)"),
     "basin_steps": ("Searches per window", 1, 1, "local BFGS searches per window (basin hopping, the first from the first guess, each other from a perturbed basin)"),
     "iterations": ("BFGS steps per search", 1, 1, "BFGS steps of each local search"),
     "basin_candidates": ("Searches per batch (0 = auto)", 1, 0,

@@ -107,12 +107,17 @@ class Progress:
     elapsed_s: float = 0.0
 
 
+def lookahead_frames(fps: float, settings: Settings) -> int:
+    """Frames each window looks past the next window's start: Settings.lookahead_s at fps."""
+    return max(0, int(round(settings.lookahead_s * fps)))
+
+
 def plan_windows(n_frames: int, fps: float, settings: Settings) -> WindowPlan:
     n = max(1, int(round(1.0 / (fps * settings.sim_dt_s))))
     dt = 1.0 / (fps * n)
     F = max(1, settings.window_steps // n)
     F = min(F, n_frames - 1)
-    stride = max(1, F - settings.overlap_frames)
+    stride = max(1, F - lookahead_frames(fps, settings))
     starts = list(range(0, max(1, n_frames - 1 - F) + 1, stride))
     if starts[-1] + F < n_frames - 1:
         starts.append(n_frames - 1 - F)

@@ -16,7 +16,9 @@ class Settings:
     """Reconstruction settings; defaults are the paper's (docs/method.md; the presets below)."""
 
     window_steps: int = 960  # simulation steps per window (rounded down to whole frames)
-    overlap_frames: int = 4  # look-ahead of each window past the next window's start
+    # look-ahead (s) of each window past the next window's start, round(lookahead_s * fps) frames:
+    # the same time at every frame rate (a count of frames gave 60 fps video half the look-ahead)
+    lookahead_s: float = 4.0 / 30.0
     basin_steps: int = 5  # local searches per window (basin hopping)
     iterations: int = 50  # BFGS iterations per local search
     sim_dt_s: float = 0.001  # simulation step (adjusted so a frame is a whole number of steps)

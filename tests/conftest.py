@@ -33,7 +33,7 @@ def shared_data_or_skip() -> Path:
 
 
 #: tiny optimisation settings that still exercise windows, basins and stitching
-TINY = dict(window_steps=42, overlap_frames=2, basin_steps=2, iterations=3, sim_dt_s=0.005)
+TINY = dict(window_steps=42, lookahead_s=2 / 30, basin_steps=2, iterations=3, sim_dt_s=0.005)
 
 
 @pytest.fixture(scope="session")

@@ -16,7 +16,7 @@ from diffphy_core.optimize import Settings
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_FLAGS = ["--preset", "fast", "--window-steps", str(TINY["window_steps"]),
-              "--overlap-frames", str(TINY["overlap_frames"]), "--basin-steps", "1", "--iterations", "2",
+              "--lookahead-s", str(TINY["lookahead_s"]), "--basin-steps", "1", "--iterations", "2",
               "--sim-dt", str(TINY["sim_dt_s"]), "--mode", "sequential"]
 NEEDED = {"clip", "frames", "wall_s", "status", "error", "physics.mpjpe_2d", "physics.foot_skate_pct",
           "physics.continuity_max_mm", "physics.fell", "kinematics.mpjpe_2d", "kinematics.tv"}

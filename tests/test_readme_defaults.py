@@ -37,7 +37,7 @@ def test_the_default_preset_is_the_one_the_readme_names():
                                                   PAPER.w_root, PAPER.w_joint, PAPER.w_image, PAPER.w_limit]),
     (r"`fast`: kp (\d+), kd (\d+);\s+`paper`: (\d+) / (\d+)",
      lambda m: [float(v) for v in m.groups()] == [FAST.kp, FAST.kd, PAPER.kp, PAPER.kd]),
-    (r"looks (\d+) frames past the next window's start", lambda m: int(m[1]) == FAST.overlap_frames),
+    (r"looks ([\d.]+) s past the next window's start", lambda m: float(m[1]) == round(FAST.lookahead_s, 3)),
     (r"`--w-landmark`, weight (\d+)", lambda m: float(m[1]) == FAST.w_landmark),
     (r"more than (\d+) cm at any of its frames is searched again, up to (\d+) more local",
      lambda m: (float(m[1]) / 100, int(m[2])) == (FAST.guard_root_m, FAST.guard_rounds)),

@@ -32,7 +32,7 @@ from diffphy_core import optimize
 pytestmark = pytest.mark.slow
 
 #: 8 frames at 30 fps, 7 steps per frame, windows of 5 frames (35 steps) starting at 0 and 2
-SETTINGS = dict(window_steps=35, overlap_frames=2, basin_steps=1, iterations=1, sim_dt_s=0.005)
+SETTINGS = dict(window_steps=35, lookahead_s=2 / 30, basin_steps=1, iterations=1, sim_dt_s=0.005)
 RUN_TIMEOUT_S = 600
 #: fault counts for the closing note (filled by the tests below)
 FAULTS: dict[str, int] = {}

@@ -544,7 +544,7 @@ class _ScriptedRun:
 
 def test_timeline_follows_the_optimised_window_until_the_user_moves_it(studio_no_browser, monkeypatch):
     st, _ = studio_no_browser
-    st.session.set_settings(window_steps=28, overlap_frames=2, sim_dt_s=0.005)  # 4-frame windows
+    st.session.set_settings(window_steps=28, lookahead_s=2 / 30, sim_dt_s=0.005)  # 4-frame windows
     run = _ScriptedRun(monkeypatch)
     st.panels.frame.value = 11  # the user parked at the end of the clip
     st._start_run(_ev())

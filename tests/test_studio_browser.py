@@ -306,7 +306,7 @@ def test_timeline_follows_the_run_until_the_user_moves_it(studio, page, monkeypa
     from test_studio_app import _ScriptedRun
 
     st, _ = studio
-    st.session.set_settings(window_steps=28, overlap_frames=2, sim_dt_s=0.005)  # 4-frame windows: 0, 2, 4, 6, 7
+    st.session.set_settings(window_steps=28, lookahead_s=2 / 30, sim_dt_s=0.005)  # 4-frame windows: 0, 2, 4, 6, 7
     run = _ScriptedRun(monkeypatch)
     st.panels.frame.value = 11  # parked away from the first window
     _wait(lambda: _slider_value(page) == 11, 10, "the page's slider at frame 11")
@@ -387,7 +387,7 @@ def test_place_a_box_under_the_feet(studio, page):
 def test_short_reconstruction_streams_progress(studio, page, page_b):
     st, _ = studio
     pb, client_b = page_b
-    st.session.set_settings(window_steps=40, overlap_frames=2, basin_steps=1, iterations=2, sim_dt_s=0.005)
+    st.session.set_settings(window_steps=40, lookahead_s=2 / 30, basin_steps=1, iterations=2, sim_dt_s=0.005)
     _tab(page, "Reconstruct")
     _tab(pb, "Reconstruct")
     page.get_by_role("button", name="Reconstruct").first.click()
@@ -565,7 +565,7 @@ def test_time_range_run_and_cancel_within_a_second(studio, page, monkeypatch):
     from diffphy_core.result import ReconstructionResult
 
     st, _ = studio
-    st.session.set_settings(window_steps=40, overlap_frames=2, basin_steps=1, iterations=3, sim_dt_s=0.005)
+    st.session.set_settings(window_steps=40, lookahead_s=2 / 30, basin_steps=1, iterations=3, sim_dt_s=0.005)
     _tab(page, "Reconstruct")
     for label, v in (("Run from frame", "2"), ("Run to frame", "9")):
         f = page.get_by_label(label, exact=True)

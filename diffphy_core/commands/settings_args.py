@@ -63,8 +63,9 @@ def add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warm-start", choices=("on", "off"),
                    help="start a window's PD targets on the frames it shares with the previous window from that "
                         "window's solution (default on)")
-    p.add_argument("--overlap-frames", type=int,
-                   help="frames each window looks ahead past the next window's start (sequential; default 4)")
+    p.add_argument("--lookahead-s", dest="lookahead_s", type=float,
+                   help="seconds each window looks ahead past the next window's start (sequential; default 0.133: "
+                        "4 frames at 30 fps, 8 at 60)")
     p.add_argument("--guard-root-m", type=float,
                    help="fall guard: search a window again when its simulated root leaves the kinematic root by "
                         "more than this (m; 0 = off)")
@@ -107,10 +108,10 @@ def settings_from(args: argparse.Namespace) -> Settings:
              if getattr(args, k, None) is not None}
     if getattr(args, "warm_start", None) is not None:
         fixed["warm_start"] = args.warm_start == "on"
-    ov = getattr(args, "overlap_frames", None)
+    ov = getattr(args, "lookahead_s", None)
     if ov is not None:
         if ov < 0:
-            raise InputError("<command line>", f"--overlap-frames must be 0 or more, found {ov}.",
-                             "pass 0 (no look-ahead) or a positive count of frames.", "overlap_frames")
-        fixed["overlap_frames"] = ov
+            raise InputError("<command line>", f"--lookahead-s must be 0 or more, found {ov}.",
+                             "pass 0 (no look-ahead) or a positive number of seconds.", "lookahead_s")
+        fixed["lookahead_s"] = ov
     return dataclasses.replace(PRESETS[args.preset], **fixed, **{k: v for k, v in given.items() if v is not None})
