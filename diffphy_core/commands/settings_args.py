@@ -29,7 +29,7 @@ def add(p: argparse.ArgumentParser) -> None:
 
     paper = PRESETS["paper"]
     p.add_argument("--preset", choices=tuple(PRESETS), default=DEFAULT_PRESET,
-                   help=f"(default {DEFAULT_PRESET}) fast: 5 ms steps, ~1 s windows, 2 basins x 15 BFGS steps, "
+                   help=f"(default {DEFAULT_PRESET}) fast: 5 ms steps, ~0.5 s windows, 2 basins x 15 BFGS steps, "
                         "kp 1000 / kd 20; paper: 1 ms steps, 960-step windows, 5 x 50, kp 200 / kd 5 (hours on a CPU)")
     p.add_argument("--window-steps", type=int, help=f"simulation steps per window (paper {paper.window_steps})")
     p.add_argument("--basin-steps", type=int, help=f"local searches per window (paper {paper.basin_steps})")
