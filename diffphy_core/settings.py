@@ -113,6 +113,8 @@ class Settings:
 #:   Bandai walk: MPJPE-G 43.2 / 87.6 / 53.5 -> 27.6 / 34.7 / 39.6 -> 26.1 / 25.0 / 32.5 mm; TV
 #:   0.353 / 0.435 / 0.350 -> 0.409 / 0.431 / 0.295. (Before the L_rv change w_landmark 100 gave 42.2
 #:   against 37.0 mm on 4 s of Bandai walk.)
+#: - lookahead_s 0.133 (4 frames at 30 fps, 8 at 60; it was a count of 4 frames): Pose2Sim (60
+#:   fps) cam01-04 MPJPE-G 433.0 / 365.6 / 270.3 / 268.7 -> 189.8 / 339.8 / 241.7 / 214.4 mm.
 PRESETS: dict[str, Settings] = {
     "paper": Settings(),
     "fast": Settings(window_steps=101, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0,
