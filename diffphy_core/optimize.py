@@ -254,16 +254,16 @@ def _solve_window(obj: WindowObjective, setup, settings: Settings, plan: WindowP
     cancelled = False
     try:
         basin.basin_hopping(ev, x0, settings, rng, perturb, on_step)
-        for extra in range(settings.guard_rounds if settings.guard_root_m > 0 else 0):
+        for _ in range(settings.guard_rounds if settings.guard_root_m > 0 else 0):
             if ev.best_frames is None or window_root_error_m(ev.best_frames, kin_root) <= settings.guard_root_m:
                 break
             stitch.guarded.add(wi)
             # one more local search from the best point with fresh curvature pairs: the window's
             # search had stalled (a line search that failed on a contact kink, or curvature pairs
             # of the basin it left). No perturbation: on 4 s of Bandai walk, searches from
-            # perturbed starts (0.05 or 0.1 rad) never ended below the best point in these rounds
-            basin.basin_hopping(ev, ev.best_x, guard_round, np.random.default_rng([settings.seed, wi, extra + 1]),
-                                perturb, on_step)
+            # perturbed starts (0.05 or 0.1 rad) never ended below the best point in these rounds.
+            # A round of one basin starts at x and accepts its result: it draws nothing from rng
+            basin.basin_hopping(ev, ev.best_x, guard_round, rng, perturb, on_step)
     except Cancelled:
         cancelled = True
     best_f, best_aux = ev.best_f, ev.best_aux
