@@ -21,7 +21,7 @@ while IFS='|' read -r name where args; do
     # twice in a row: the first run fills the persistent compile cache, the second is the warm one
     ( export DIFFPHY_JAX_CACHE=$PWD/.jaxcache_gpu
       for pass in cold warm; do start=$(date +%s)
-        timeout "$limit" taskset -c "$core,$((core+1))" python3 -c "import sys; from diffphy_core.cli import main; sys.exit(main(sys.argv[1:]))" ${args//PASS/$pass} > "$res/$name.$pass.log" 2>&1
+        timeout $(( limit / 2 )) taskset -c "$core,$((core+1))" python3 -c "import sys; from diffphy_core.cli import main; sys.exit(main(sys.argv[1:]))" ${args//PASS/$pass} > "$res/$name.$pass.log" 2>&1
         echo "== $name $pass rc $? after $(( $(date +%s) - start )) s" | tee -a "$res/$name.$pass.log"
       done ) &
   else
