@@ -118,7 +118,7 @@ def prepare(est: KinematicEstimates, scene: Scene | None = None, body: body_mod.
         shape, qpos_cam = calibrate_body(shape, qpos_cam, lm3, w, est.convention)
     if scene is None:
         wfc = ground.estimate_ground(shape, qpos_cam, fps=est.fps)
-        scene = Scene(world_from_camera=sole_height_corrected(shape, qpos_cam, wfc, est.fps))
+        scene = Scene(world_from_camera=sole_height_corrected(shape, qpos_cam, wfc))
     qpos = ground.qpos_to_world(qpos_cam, scene.world_from_camera)
     qpos, outliers = clean_kinematics(qpos)
     if not np.all(np.isfinite(qpos)):
@@ -135,50 +135,28 @@ def prepare(est: KinematicEstimates, scene: Scene | None = None, body: body_mod.
                  bad_frames=bad)
 
 
-#: a foot whose stillest point moves slower than this (m/s, 3D) between two frames stands on the
-#: floor: a swinging foot moves at 1-5 m/s, a foot in flight rises or falls
-STILL_FOOT_SPEED_M_S = 0.25
-#: with fewer still-foot frames than this share of the clip (a run at 30 fps, a jump), the floor goes
-#: at SOLE_PERCENTILE of the per-frame lowest foot point instead ...
-STILL_FOOT_MIN_SHARE = 0.1
-#: ... below the median, so that flight phases (no foot down) do not count
+#: percentile over frames of the lowest foot point that `sole_height_corrected` puts on the floor:
+#: below the median, so that flight phases of a run or a jump (no foot down) do not count
 SOLE_PERCENTILE = 25.0
 #: the correction is only made when it is smaller than this (m): a larger one means no foot is ever down
 SOLE_MAX_SHIFT_M = 0.10
 
 
-def sole_height_corrected(shape: body_mod.BodyShape, qpos_cam: np.ndarray, world_from_camera: np.ndarray,
-                          fps: float) -> np.ndarray:
-    """world_from_camera with the floor moved along its normal to where the kinematic feet stand:
-    the median height of the lowest point of a still foot (the lower foot of a frame, its stillest
-    point slower than STILL_FOOT_SPEED_M_S), or SOLE_PERCENTILE of the per-frame lowest foot point
-    when too few frames have a still foot.
-
-    Eq. 1 puts the plane through the middle of the k lowest surface points, so a standing capsule
-    foot sinks below it, and the lower quartile of all frames' lowest foot points (this function's
-    rule before) left the planted feet of clean CMU and Bandai walks floating 1 cm over the floor
-    (median; 90th percentile 2.1-2.6 cm). The simulated heel, which cannot float, then touched down
-    while its kinematic heel was still 1-2 cm up and moving, and slid: the foot skate of a landing."""
+def sole_height_corrected(shape: body_mod.BodyShape, qpos_cam: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
+    """world_from_camera with the floor moved along its normal so that the feet's lowest surface
+    points stand on it (SOLE_PERCENTILE of the per-frame lowest foot point at z = 0). Eq. 1 puts the
+    plane through the middle of the k lowest surface points, so the soles of a standing foot sit
+    below it (18 mm on clean Bandai walk): the simulated body, which cannot sink, then stands taller
+    than the track it must follow."""
     from . import ground
     from .metrics import foot_points
 
     q = ground.qpos_to_world(qpos_cam, world_from_camera)
-    pts = foot_points(shape, q)  # (T, 2, P, 3)
-    low = pts[..., 2].min(-1)  # (T, 2)
-    lowest = np.nanmin(low, 1) if low.size else low
-    shift = None
-    if pts.shape[0] >= 2:
-        speed = np.linalg.norm(pts[1:] - pts[:-1], axis=-1).min(-1) * float(fps)  # (T-1, 2) stillest point
-        pair_low = np.maximum(low[1:], low[:-1])
-        lower = pair_low <= np.nanmin(pair_low, 1, keepdims=True)
-        still = (speed < STILL_FOOT_SPEED_M_S) & lower & np.isfinite(pair_low)
-        if still.any(1).sum() >= STILL_FOOT_MIN_SHARE * (pts.shape[0] - 1):
-            shift = float(np.median(pair_low[still]))
-    if shift is None:
-        lowest = lowest[np.isfinite(lowest)]
-        if lowest.size == 0:
-            return world_from_camera
-        shift = float(np.percentile(lowest, SOLE_PERCENTILE))
+    low = foot_points(shape, q)[..., 2].min(axis=(1, 2))
+    low = low[np.isfinite(low)]
+    if low.size == 0:
+        return world_from_camera
+    shift = float(np.percentile(low, SOLE_PERCENTILE))
     if abs(shift) > SOLE_MAX_SHIFT_M:
         return world_from_camera
     out = np.array(world_from_camera, np.float64)

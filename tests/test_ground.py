@@ -432,36 +432,3 @@ def test_shared_mocap_hops_ground():
     kinematics-only benchmark's ground_angle_deg within 3 degrees (it was 8.5 and 14.7)."""
     assert _shared_mocap_ground("cmu_131_03_start_hop_stop.bvh", "clean", 1.0) < 3.0
     assert _shared_mocap_ground("cmu_131_03_start_hop_stop.bvh", "noisy", 2.0, seed=0) < 3.0
-
-
-def _standing_clip(heights_m, speeds_m_s, fps=30.0):
-    """A default body standing upright (both soles level), its soles at heights_m (T,) over z = 0,
-    gliding forward at speeds_m_s (T,): a hand-made kinematic track in world coordinates."""
-    from diffphy_core import body as body_mod
-    b = body_mod.make_body()
-    T = len(heights_m)
-    q = np.zeros((T, 71))
-    q[:, 3] = 1.0
-    q[:, 7::4] = 1.0
-    q[:, 2] = b.offsets_m[0][2] + np.asarray(heights_m)
-    q[:, 0] = np.concatenate([[0.0], np.cumsum(np.asarray(speeds_m_s)[1:] / fps)])
-    return b, q
-
-
-def test_floor_goes_where_the_still_feet_stand():
-    """20 frames standing still with the soles 10 mm up, then 20 frames gliding at 1 m/s with the
-    soles on z = 0 (a skimming swing): the floor moves up 10 mm, under the still feet. The lower
-    quartile of all frames' lowest foot points (the rule before) would have left it at 0."""
-    from diffphy_core.pipeline import sole_height_corrected
-    b, q = _standing_clip(np.r_[np.full(20, 0.010), np.zeros(20)], np.r_[np.zeros(20), np.ones(20)])
-    out = sole_height_corrected(b, q, np.eye(4), 30.0)
-    assert abs(-out[2, 3] - 0.010) < 1e-6
-
-
-def test_floor_without_still_feet_falls_back_to_the_lower_quartile():
-    """No foot ever still (gliding at 1 m/s): the floor goes at the 25th percentile of the lowest foot
-    point over frames, here soles at 0, 10, 20 and 30 mm in equal parts -> 7.5 mm."""
-    from diffphy_core.pipeline import sole_height_corrected
-    b, q = _standing_clip(np.repeat([0.0, 0.01, 0.02, 0.03], 10), np.ones(40))
-    out = sole_height_corrected(b, q, np.eye(4), 30.0)
-    assert abs(-out[2, 3] - 0.0075) < 1e-6

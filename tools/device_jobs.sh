@@ -30,7 +30,9 @@ while IFS='|' read -r name where args; do
       IFS=';' read -ra parts <<< "${args//;;/;}"
       for a in "${parts[@]}"; do i=$((i + 1)); start=$(date +%s); left=$(( limit - (start - t0) ))
         [ "$left" -le 5 ] && break
-        timeout "$left" taskset -c "$core,$((core+1))" python3 -c "import sys; from diffphy_core.cli import main; sys.exit(main(sys.argv[1:]))" $a > "$res/$name.$i.log" 2>&1
+        # a leading "NAME=value" word sets that environment variable for this job alone
+        a="${a#"${a%%[! ]*}"}"; envv=""; case "$a" in *=*) first=${a%% *}; case "$first" in *=*) envv=$first; a=${a#"$first"};; esac;; esac
+        timeout "$left" env $envv taskset -c "$core,$((core+1))" python3 -c "import sys; from diffphy_core.cli import main; sys.exit(main(sys.argv[1:]))" $a > "$res/$name.$i.log" 2>&1
         echo "== $name.$i rc $? after $(( $(date +%s) - start )) s" | tee -a "$res/$name.$i.log"
       done ) &
   fi
