@@ -62,7 +62,7 @@ def window_plan(n_frames: int, fps: float, settings: dict) -> tuple[list[int], i
     over n_frames; parallel mode reports all its windows as one."""
     from diffphy_core import optimize
 
-    s = optimize.settings_with(settings)
+    s = optimize.settings_with(settings, fps=fps)
     if s.mode == "parallel" or n_frames < 2:
         return [0], max(n_frames - 1, 0)
     plan = optimize.plan_windows(n_frames, fps, s)
@@ -127,7 +127,7 @@ class ReconstructWorker:
     def _reconstruct(self, req: RunRequest):
         from diffphy_core import optimize, pipeline
 
-        settings = optimize.settings_with(req.settings)
+        settings = optimize.settings_with(req.settings, fps=getattr(req.est, "fps", None))
         kw = {}
         if settings.mode != "parallel" and hasattr(req.est, "n_frames"):
             # prepared here (as reconstruct would) to hand it the objective whose cancel is cheap

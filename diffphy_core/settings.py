@@ -127,8 +127,15 @@ PRESETS: dict[str, Settings] = {
 DEFAULT_PRESET = "fast"
 
 
-def settings_with(overrides: dict | None = None, preset: str = DEFAULT_PRESET) -> Settings:
+def settings_with(overrides: dict | None = None, preset: str = DEFAULT_PRESET, fps: float | None = None) -> Settings:
     """The preset's Settings with the given fields replaced; unknown names are ignored (a project
-    saved by another version may hold fields this one lacks)."""
+    saved by another version may hold fields this one lacks).
+
+    A project saved before the look-ahead was a time holds `overlap_frames` (frames at the clip's
+    rate); given the clip's fps it becomes the same look-ahead in seconds, unless `lookahead_s`
+    is set too."""
+    o = dict(overrides or {})
+    if "overlap_frames" in o and "lookahead_s" not in o and fps:
+        o["lookahead_s"] = float(o["overlap_frames"]) / float(fps)
     names = {f.name for f in dataclasses.fields(Settings)}
-    return dataclasses.replace(PRESETS[preset], **{k: v for k, v in (overrides or {}).items() if k in names})
+    return dataclasses.replace(PRESETS[preset], **{k: v for k, v in o.items() if k in names})

@@ -20,3 +20,14 @@ def test_lookahead_is_the_same_time_at_30_and_60_fps():
     # no look-ahead: windows tile the clip
     none = dataclasses.replace(s, lookahead_s=0.0)
     assert optimize.plan_windows(61, 30.0, none).starts == [0, 14, 28, 42, 46]
+
+
+def test_a_project_saved_with_a_look_ahead_in_frames_keeps_its_look_ahead():
+    """A project of the version before holds overlap_frames (frames at the clip's rate): 6 frames of
+    a 60 fps clip are 0.1 s, 6 look-ahead frames again; an explicit lookahead_s wins; without the
+    clip's fps the old field is dropped (the default's 0.133 s)."""
+    old = {"overlap_frames": 6}
+    s = optimize.settings_with(old, fps=60.0)
+    assert abs(s.lookahead_s - 0.1) < 1e-12 and optimize.lookahead_frames(60.0, s) == 6
+    assert optimize.settings_with({**old, "lookahead_s": 0.2}, fps=60.0).lookahead_s == 0.2
+    assert optimize.settings_with(old).lookahead_s == optimize.settings_with().lookahead_s
