@@ -25,6 +25,11 @@ if TYPE_CHECKING:
 #: initial state and its predecessor's state at the join
 JOIN_POSE_WEIGHT = 100.0
 JOIN_VEL_WEIGHT = 0.01
+#: deepest a foot may start in the floor (m) when the initial state is free: the settled first pose
+#: (pipeline._settle_initial_height) starts 1 mm in contact. Unbounded, the search sank a Pose2Sim
+#: body's first pose 7 cm into the floor (its kinematic feet floated 8 cm) and the contact
+#: launched it: the root rose 11 cm in the first 5 frames (60 fps)
+INIT_CONTACT_M = 0.001
 
 
 class WindowKernel:
@@ -59,6 +64,14 @@ class WindowKernel:
         def window_loss(x, args: WindowArgs, consts: ModelConstants):
             base_q0, base_v0, kin_q, mask = args.base_q0, args.base_v0, args.kin_q, args.mask
             foot_body, foot_fromto, foot_radius = consts.foot_body, consts.foot_fromto_m, consts.foot_radius_m
+            shape = _Offsets(consts.offsets_m, consts.landmark_offsets_m)
+
+            def foot_points(bp, bq):  # (N, P, 3): end-sphere bottoms of the foot capsules
+                ends = jnp.stack([bp[:, foot_body] + quat.rotate(bq[:, foot_body], foot_fromto[:, :3]),
+                                  bp[:, foot_body] + quat.rotate(bq[:, foot_body], foot_fromto[:, 3:])], 2)
+                ends = ends - jnp.stack([jnp.zeros_like(foot_radius)] * 2 + [foot_radius], -1)[None, :, None]
+                return ends.reshape(bp.shape[0], -1, 3)
+
             xk = layout.knots(x)
             dq, dv = layout.initial_offsets(x, args.free_init)
             b_pos, b_rot, b_joints = skeleton.split_qpos(base_q0)
@@ -66,6 +79,11 @@ class WindowKernel:
                 b_pos + dq[:3],
                 quat.mul(b_rot, quat.exp(dq[3:6])),
                 quat.mul(b_joints, quat.exp(dq[6:].reshape(16, 3))).reshape(-1)])
+            # a free initial state never starts with a foot deeper than INIT_CONTACT_M in the floor:
+            # its root is lifted out (a fixed one, a continuous join's, is the predecessor's state)
+            p0, r0, j0 = skeleton.split_qpos(q0[None])
+            low0 = jnp.min(foot_points(*body_mod.forward_kinematics(shape, p0, r0, j0)[:2])[..., 2])
+            q0 = q0.at[2].add(args.free_init * jax.nn.relu(-INIT_CONTACT_M - low0))
             v0 = base_v0 + dv
             k_pos, k_rot, k_joints = skeleton.split_qpos(kin_q)  # (F+1, 3), (F+1, 4), (F+1, 16, 4)
             knots = quat.log(k_joints) + xk
@@ -74,7 +92,6 @@ class WindowKernel:
             qf = jnp.concatenate([q0[None], qp[n - 1:: n]], 0)
             vf = jnp.concatenate([v0[None], qv[n - 1:: n]], 0)
             s_pos, s_rot, jq = skeleton.split_qpos(qf)
-            shape = _Offsets(consts.offsets_m, consts.landmark_offsets_m)
             bpos, bquat, lm = body_mod.forward_kinematics(shape, s_pos, s_rot, jq)
             rot_sim = jnp.concatenate([s_rot[:, None], jq], 1)
             rot_kin = jnp.concatenate([k_rot[:, None], k_joints], 1)
@@ -86,10 +103,7 @@ class WindowKernel:
                 "limit": losses.limit_loss(jq, limits),
             }
             if w.slide:
-                ends = jnp.stack([bpos[:, foot_body] + quat.rotate(bquat[:, foot_body], foot_fromto[:, :3]),
-                                  bpos[:, foot_body] + quat.rotate(bquat[:, foot_body], foot_fromto[:, 3:])], 2)
-                ends = ends - jnp.stack([jnp.zeros_like(foot_radius)] * 2 + [foot_radius], -1)[None, :, None]
-                terms["slide"] = losses.slide_loss(ends.reshape(F + 1, -1, 3))
+                terms["slide"] = losses.slide_loss(foot_points(bpos, bquat))
             if w.smooth:
                 terms["smooth"] = losses.smooth_loss(xk)
             if w.jerk:

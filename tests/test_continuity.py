@@ -71,3 +71,25 @@ def test_a_soft_join_jump_shows_in_continuity(demo_setup, demo_estimates, tiny_s
     # at a join the gap is the start's position offset minus dt x its velocity offset (< 1 m/s here)
     assert cont > 1.0
     assert abs(cont - max(jumps)) < 1.0 + 1e3 * res.sim_dt_s
+
+
+def test_a_free_first_state_never_starts_in_the_floor(demo_setup, tiny_objective):
+    """The first window's initial state is a variable; an offset that sinks the root 5 cm would put
+    the feet 5 cm into the floor, and the contact would launch the body. The stored first pose
+    (checked by forward kinematics in numpy) has its lowest foot point no deeper than 1 mm. A fixed
+    initial state (a continuous join's) stays exactly as handed over."""
+    from diffphy_core import kernel, metrics, optimize, pipeline
+
+    setup = pipeline._settle_initial_height(demo_setup)
+    obj = tiny_objective
+    q0, v0 = setup.kin_qpos_frames[0], setup.kin_qvel_frames[0]
+    x = np.zeros(obj.n_vars)
+    x[obj.layout.init_slice.start + 2] = -0.05  # dq: root position z
+    for free, expect_low in ((True, -kernel.INIT_CONTACT_M), (False, None)):
+        args = optimize._window_args(setup, obj.plan, 0, q0, v0, free_init=free)
+        qf = np.asarray(obj.value(x, args)[1][0])
+        low = metrics.foot_points(setup.body, qf[:1])[..., 2].min()
+        if free:
+            assert abs(low - expect_low) < 1e-6, low
+        else:
+            assert qf[0, 2] == q0[2] and np.allclose(qf[0], q0, atol=1e-12)
