@@ -18,11 +18,15 @@ while IFS='|' read -r name where args; do
   [ -z "$name" ] && continue
   args="${args//RES/$res}"
   if [ "$where" = gpu ]; then
-    # twice in a row: the first run fills the persistent compile cache, the second is the warm one
-    ( export DIFFPHY_JAX_CACHE=$PWD/.jaxcache_gpu
-      for pass in cold warm; do start=$(date +%s)
-        timeout $(( limit / 2 )) taskset -c "$core,$((core+1))" python3 -c "import sys; from diffphy_core.cli import main; sys.exit(main(sys.argv[1:]))" ${args//PASS/$pass} > "$res/$name.$pass.log" 2>&1
-        echo "== $name $pass rc $? after $(( $(date +%s) - start )) s" | tee -a "$res/$name.$pass.log"
+    # the first part twice in a row (PASS = cold, then warm: the first run fills the persistent
+    # compile cache), then any further ";;" parts once each, all on the one GPU one after another
+    ( export DIFFPHY_JAX_CACHE=$PWD/.jaxcache_gpu; t0=$(date +%s)
+      IFS=';' read -ra parts <<< "${args//;;/;}"
+      first=${parts[0]}; runs=("${first//PASS/cold}" "${first//PASS/warm}" "${parts[@]:1}"); i=0
+      for a in "${runs[@]}"; do i=$((i + 1)); start=$(date +%s); left=$(( limit - (start - t0) ))
+        [ "$left" -le 5 ] && break
+        timeout "$left" taskset -c "$core,$((core+1))" python3 -c "import sys; from diffphy_core.cli import main; sys.exit(main(sys.argv[1:]))" $a > "$res/$name.$i.log" 2>&1
+        echo "== $name.$i rc $? after $(( $(date +%s) - start )) s" | tee -a "$res/$name.$i.log"
       done ) &
   else
     # "a ;; b": jobs a then b on the same two cores, within one limit together
