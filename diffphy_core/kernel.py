@@ -28,7 +28,7 @@ JOIN_VEL_WEIGHT = 0.01
 #: deepest a foot may start in the floor (m) when the initial state is free: the settled first pose
 #: (pipeline._settle_initial_height) starts 1 mm in contact. Unbounded, the search sank a Pose2Sim
 #: body's first pose 7 cm into the floor (its kinematic feet floated 8 cm) and the contact
-#: launched it: the root rose 11 cm in the first 5 frames (60 fps)
+#: launched it: the root rose 9 cm in the first 5 frames (60 fps)
 INIT_CONTACT_M = 0.001
 
 
