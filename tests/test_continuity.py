@@ -77,7 +77,7 @@ def test_a_free_first_state_never_starts_in_the_floor(demo_setup, tiny_objective
     """The first window's initial state is a variable; an offset that sinks the root 5 cm would put
     the feet 5 cm into the floor, and the contact would launch the body. The stored first pose
     (checked by forward kinematics in numpy) has its lowest foot point no deeper than 1 mm. A fixed
-    initial state (a continuous join's) stays exactly as handed over."""
+    initial state (a continuous join's) stays as handed over (its height to the bit)."""
     from diffphy_core import kernel, metrics, optimize, pipeline
 
     setup = pipeline._settle_initial_height(demo_setup)
