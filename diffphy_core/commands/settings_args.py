@@ -108,10 +108,10 @@ def settings_from(args: argparse.Namespace) -> Settings:
              if getattr(args, k, None) is not None}
     if getattr(args, "warm_start", None) is not None:
         fixed["warm_start"] = args.warm_start == "on"
-    ov = getattr(args, "lookahead_s", None)
-    if ov is not None:
-        if ov < 0:
-            raise InputError("<command line>", f"--lookahead-s must be 0 or more, found {ov}.",
+    ahead_s = getattr(args, "lookahead_s", None)
+    if ahead_s is not None:
+        if ahead_s < 0:
+            raise InputError("<command line>", f"--lookahead-s must be 0 or more, found {ahead_s}.",
                              "pass 0 (no look-ahead) or a positive number of seconds.", "lookahead_s")
-        fixed["lookahead_s"] = ov
+        fixed["lookahead_s"] = ahead_s
     return dataclasses.replace(PRESETS[args.preset], **fixed, **{k: v for k, v in given.items() if v is not None})
