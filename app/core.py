@@ -17,6 +17,13 @@ def body_for(session: Session, est) -> body_mod.BodyShape:
     return body_mod.body_from_estimates(est, session.edits.height_m, session.edits.mass_kg)
 
 
+def placement_of(session: Session) -> str:
+    """The project's placement setting (Settings.placement): how its 3D joints are placed."""
+    from diffphy_core import optimize
+
+    return optimize.settings_with(session.edits.settings).placement
+
+
 def build_tracks(session: Session) -> Tracks:
     """Estimates -> personalised body -> kinematic world track (pipeline.prepare), its plausibility
     warnings and the clip's ground truth, plus the physics track of the project's saved result
@@ -26,10 +33,12 @@ def build_tracks(session: Session) -> Tracks:
     est = session.load_estimates()
     shape = body_for(session, est)
     user_ground = session.edits.world_from_camera is not None
-    setup = pipeline.prepare(est, scene=session.scene() if user_ground else None, body=shape)
+    setup = pipeline.prepare(est, scene=session.scene() if user_ground else None, body=shape,
+                             placement=placement_of(session))
     estimated = np.asarray(setup.scene.world_from_camera, np.float64)
     ref = session.load_reference()
     tr = Tracks(est=est, body=setup.body, world_from_camera=estimated, estimated_world_from_camera=estimated,
+                placement=placement_of(session),
                 kin_qpos=np.asarray(setup.kin_qpos_frames), kin_landmarks=np.asarray(setup.kin_landmarks_world),
                 reference=ref if ref is not None and ref.n_frames == est.n_frames else None,
                 warnings=tuple(plausibility.setup_warnings(est, setup, session.estimates_name)))

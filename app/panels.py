@@ -65,6 +65,9 @@ ADVANCED_CHOICES = {
     "first_guess": ("First guess", ("contact", "kinematic"),
                     "where each window's PD targets start: contact = kinematic targets plus a contact-aware "
                     "inverse dynamics; kinematic = the kinematic targets alone (the paper)"),
+    "placement": ("Placement", ("keypoints", "estimator"),
+                  "where the 3D joints sit in the camera frame: keypoints = the translation their 2D keypoints "
+                  "imply (an estimator's distance is off by per cent); estimator = the estimates' own"),
     "mode": ("Window mode", ("auto", "sequential", "parallel"),
              "sequential (auto): windows in order, one continuous simulation; parallel: all windows batched, "
              "joined at a penalty (the output jumps at joins)"),

@@ -30,6 +30,7 @@ class Tracks:
     result_start: int = 0  # clip frame of the result's first frame (a run over a time range)
     reference: KinematicEstimates | None = None  # ground truth of the clip (3D joints, camera frame), if any
     warnings: tuple = ()  # plausibility.PlausibilityWarning of the clip and its prepared setup
+    placement: str = "keypoints"  # how kin_qpos was placed (Settings.placement)
 
     @property
     def n_frames(self) -> int:

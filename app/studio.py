@@ -236,6 +236,12 @@ class Studio:
     def _on_session_change(self, label: str) -> None:
         """Called after every edit (any thread): bring the tracks in line with the edits."""
         e = self.session.edits
+        if core.placement_of(self.session) != self.tracks.placement:
+            # the kinematic track itself moves: prepare it again (seconds, so outside the lock)
+            new = core.build_tracks(self.session)
+            with self.ui.lock:
+                self.tracks = new
+                self.ui.body_dirty = True
         with self.ui.lock:
             tr = self.tracks
             want = tr.estimated_world_from_camera if e.world_from_camera is None else np.asarray(e.world_from_camera)
@@ -299,7 +305,8 @@ class Studio:
         from diffphy_core import pipeline
 
         self.notify(ev.client, "Ground", "estimating the ground plane from the kinematic track…")
-        setup = pipeline.prepare(self.session.load_estimates(), scene=None, body=self.tracks.body)
+        setup = pipeline.prepare(self.session.load_estimates(), scene=None, body=self.tracks.body,
+                                 placement=core.placement_of(self.session))
         with self.ui.lock:
             self.tracks = dataclasses.replace(self.tracks, estimated_world_from_camera=np.asarray(setup.scene.world_from_camera))
         self.session.set_ground(setup.scene.world_from_camera)

@@ -131,7 +131,7 @@ class ReconstructWorker:
         kw = {}
         if settings.mode != "parallel" and hasattr(req.est, "n_frames"):
             # prepared here (as reconstruct would) to hand it the objective whose cancel is cheap
-            setup = pipeline.prepare(req.est, req.scene, req.body)
+            setup = pipeline.prepare(req.est, req.scene, req.body, placement=settings.placement)
             plan = optimize.plan_windows(setup.n_frames, setup.fps, settings)
             kw = dict(setup=setup, objective=_CancelCheapObjective(optimize.cached_objective(setup, settings, plan)))
         return pipeline.reconstruct(req.est, scene=req.scene, body=req.body, settings=settings,

@@ -318,7 +318,7 @@ def run_clip(job: dict) -> dict:
     est, ref, settings, label = job["est"], job.get("ref"), job["settings"], job["estimates"]
     t0 = time.time()
     warnings = [str(w) for w in plausibility.check_estimates(est, label)]
-    setup = pipeline.prepare(est)
+    setup = pipeline.prepare(est, placement=settings.placement)
     warnings += [str(w) for w in plausibility.check_ground(setup, est, label)]
     prepare_s = time.time() - t0
     shared = jax_setup.PERSISTENT_CACHE and not os.environ.get("DIFFPHY_NO_JAX_CACHE")

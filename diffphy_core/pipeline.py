@@ -93,15 +93,19 @@ def calibrate_body(shape: body_mod.BodyShape, qpos_cam: np.ndarray, lm3: np.ndar
 
 def prepare(est: KinematicEstimates, scene: Scene | None = None, body: body_mod.BodyShape | None = None,
             bad_frames: np.ndarray | None = None, calibrate: bool = True,
-            temporal_filter: str = "savgol") -> Setup:
+            temporal_filter: str = "savgol", placement: str = "keypoints") -> Setup:
     """Personalise the body, retarget the 3D estimate, estimate the ground (unless a scene is given)
     and express the kinematic track in the world frame. calibrate: fit the body's landmarks, hip and
     shoulder placement to the clip (`calibrate_body`); setup.body is then that fitted body.
     temporal_filter: how the estimates' 3D joints and 2D keypoints are smoothed over time first
-    (filtering.filter_estimates: "savgol", "one_euro", or "none" for input that is already smooth)."""
+    (filtering.filter_estimates: "savgol", "one_euro", or "none" for input that is already smooth).
+    placement: "keypoints" moves the 3D joints to where the 2D keypoints put them (placement.py),
+    before the filter; "estimator" keeps the estimator's translation (Settings.placement)."""
     from . import filtering, ground, plausibility
+    from .placement import placed
 
     est = plausibility.screened(est)  # refuses implausible estimates before any compute; marks jump frames bad
+    est = placed(est, placement)
     est = filtering.filter_estimates(est, temporal_filter)
     lm3, lm2, conf = est.landmarks()
     shape = body if body is not None else body_mod.body_from_estimates(est)
@@ -217,7 +221,7 @@ def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_
         from .optimize import settings_with
 
         settings = settings_with()  # the default preset, as the CLI and the studio use
-    setup = setup or prepare(est, scene, body, bad_frames)
+    setup = setup or prepare(est, scene, body, bad_frames, placement=settings.placement)
     run_setup = _settle_initial_height(setup)
     # "auto" is sequential on every backend: only the sequential windows make one continuous
     # simulation; parallel mode (all windows batched, joined at a penalty) is explicit

@@ -70,6 +70,10 @@ class Settings:
     # `iterations` BFGS steps from its best point, before the run moves on (0 = off, the paper)
     guard_root_m: float = 0.0
     guard_rounds: int = 0
+    # where the clip's 3D joints sit in the camera frame (placement.PLACEMENTS): "keypoints" moves
+    # them to the translation their 2D keypoints imply, the depth error smoothed over time (a
+    # monocular estimator's distance is off by per cent); "estimator" keeps the estimator's own
+    placement: str = "keypoints"
 
     def weights(self) -> LossWeights:
         return LossWeights(self.w_root, self.w_joint, self.w_image, self.w_limit, self.w_slide, self.w_smooth, self.w_jerk,

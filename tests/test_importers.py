@@ -9,7 +9,7 @@ import pytest
 
 from diffphy_core import camera, estimates, skeleton
 from diffphy_core.errors import InputError
-from diffphy_core.importers import common, h36m, mediapipe_video, openpose, smpl_joints
+from diffphy_core.importers import h36m, mediapipe_video, openpose, smpl_joints
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 K = np.array([1000.0, 1100.0, 320.0, 240.0])
@@ -25,18 +25,6 @@ def _body(rng, n):
 
 
 # ------------------------------------------------------------------ translation solver / mediapipe
-def test_solve_translation_recovers_known_translation():
-    rng = np.random.default_rng(0)
-    X = _body(rng, 33)
-    t_true = np.array([0.4, -0.3, 3.7])
-    t = common.solve_translation(X, _project(X + t_true), np.ones(33), K)
-    assert np.linalg.norm(t - t_true) < 1e-9
-    # noisy pixels (1 px) still give the translation to well under 1 cm
-    uv = _project(X + t_true) + rng.normal(0, 1.0, (33, 2))
-    assert np.linalg.norm(common.solve_translation(X, uv, np.ones(33), K) - t_true) < 0.01
-    assert np.isnan(common.solve_translation(X[:1], uv[:1], np.ones(1), K)).all()
-
-
 def test_from_mediapipe_arrays_synthetic():
     rng = np.random.default_rng(1)
     T = 4

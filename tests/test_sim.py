@@ -166,17 +166,29 @@ def _rollout_loss(roll, q0, u):
     return jnp.sum(qp[:, :3] ** 2) + jnp.sum(qp[:, 7:] ** 2) + 1e-3 * jnp.sum(qv ** 2)
 
 
+#: steps of the speed-option gradient checks: whole blocks of 7 (the remainder block is checked on a
+#: toy step below; compiling a second MJX block for it doubled this test's time)
+SPEED_STEPS = 42
+
+
+@pytest.fixture(scope="module")
+def stock_rollout_loss(standing):
+    """The stock float64 rollout loss, jitted once for every speed option it is compared with."""
+    b, scene, opts, model, q0 = standing
+    stock = sim.MjxRollout(model, opts)
+    return jax.jit(lambda uu: _rollout_loss(stock, jnp.asarray(q0), uu))
+
+
 @pytest.mark.parametrize("speed,rtol", [(dict(remat_every=7), 1e-4), (LEAN, 3e-2), (SELECT, 1e-4),
                                         (dict(solver_gradient="unrolled"), 1e-4)],
                          ids=["remat_blocks", "lean", "select", "unrolled"])
-def test_speed_options_gradient_matches_float64_finite_differences(standing, speed, rtol):
-    """Directional derivative of a 40-step rollout loss (feet on the ground) along a PD-target
-    direction: autodiff with the speed options vs central differences of the stock float64 rollout.
-    40 steps in blocks of 7 leave a 5-step remainder block."""
+def test_speed_options_gradient_matches_float64_finite_differences(standing, stock_rollout_loss, speed, rtol):
+    """Directional derivative of a 42-step rollout loss (feet on the ground) along a PD-target
+    direction: autodiff with the speed options vs central differences of the stock float64 rollout."""
     import dataclasses
 
     b, scene, opts, model, q0 = standing
-    S = 40
+    S = SPEED_STEPS
     u = jnp.asarray(_swing_targets(S, opts.dt_s))
     rng = np.random.default_rng(3)
     e = np.zeros((S, 16, 3))
@@ -184,13 +196,30 @@ def test_speed_options_gradient_matches_float64_finite_differences(standing, spe
     e = jnp.asarray(e)
     fast = dataclasses.replace(opts, **speed)
     g = jax.jit(jax.grad(lambda uu: _rollout_loss(sim.MjxRollout(sim.build_model(b, scene, fast), fast), jnp.asarray(q0), uu)))(u)
-    stock = sim.MjxRollout(model, opts)
-    f = jax.jit(lambda uu: _rollout_loss(stock, jnp.asarray(q0), uu))
+    f = stock_rollout_loss
     h = 1e-4
     fd = (float(f(u + h * e)) - float(f(u - h * e))) / (2 * h)
     ad = float(jnp.sum(g * e))
     assert np.isfinite(ad) and abs(fd) > 1e-3  # the direction matters for the loss
     assert abs(ad - fd) <= rtol * abs(fd), (ad, fd)
+
+
+@pytest.mark.parametrize("S,k", [(40, 7), (5, 7), (14, 7), (9, 1), (9, 0)])
+def test_checkpointed_blocks_give_the_plain_scan_and_its_gradient(S, k):
+    """sim._scan_steps in blocks of k (with a shorter last block when k does not divide S) against
+    an unblocked lax.scan of the same nonlinear step: same outputs, same gradient."""
+    def step(state, x):
+        nxt = jnp.sin(state) * 0.9 + x * state + 0.1 * x ** 2
+        return nxt, nxt ** 2
+
+    xs = jnp.asarray(np.random.default_rng(S + k).normal(size=(S, 3)))
+    s0 = jnp.asarray([0.3, -0.2, 0.5])
+    blocked = lambda x: sim._scan_steps(step, s0, x, k)  # noqa: E731
+    plain = lambda x: jax.lax.scan(step, s0, x)[1]  # noqa: E731
+    np.testing.assert_allclose(np.asarray(blocked(xs)), np.asarray(plain(xs)), rtol=1e-12)
+    gb = jax.grad(lambda x: jnp.sum(blocked(x) * jnp.cos(x)))(xs)
+    gp = jax.grad(lambda x: jnp.sum(plain(x) * jnp.cos(x)))(xs)
+    np.testing.assert_allclose(np.asarray(gb), np.asarray(gp), rtol=1e-10)
 
 
 def test_bad_speed_options_name_the_field(standing):

@@ -111,7 +111,7 @@ def reconstruct_and_score(est: KinematicEstimates, settings: Settings, estimates
 
     t0 = time.perf_counter()
     if kinematics_only:
-        setup = pipeline.prepare(est)
+        setup = pipeline.prepare(est, placement=settings.placement)
         rep = {"kinematics": metrics.track_metrics(setup.body, setup.kin_qpos_frames, setup.kin_landmarks_world,
                                                    setup.scene, estimates_2d, reference, setup.bad_frames),
                "physics": None}

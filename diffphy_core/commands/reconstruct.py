@@ -85,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     body = body_from_estimates(est, args.height, args.mass) if (args.height or args.mass) else None
-    setup = pipeline.prepare(est, body=body)
+    setup = pipeline.prepare(est, body=body, placement=settings.placement)
     for w in plausibility.check_ground(setup, est, args.estimates):
         print(f"warning: {w}", file=sys.stderr)
     bar = TerminalProgress(settings.iterations, settings.basin_steps)

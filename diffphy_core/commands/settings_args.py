@@ -71,6 +71,9 @@ def add(p: argparse.ArgumentParser) -> None:
                         "more than this (m; 0 = off)")
     p.add_argument("--guard-rounds", type=int,
                    help="fall guard: at most this many more local searches per window, each from its best point (0 = off)")
+    p.add_argument("--placement", choices=("keypoints", "estimator"),
+                   help="where the 3D joints sit in the camera frame: keypoints (default; the translation their "
+                        "2D keypoints imply, its depth smoothed over 0.6 s) or estimator (the estimates' own)")
     p.add_argument("--dtype", choices=("float64", "float32"),
                    help="precision of the simulation (float32: faster on a GPU)")
     p.add_argument("--max-contacts", type=int,
@@ -104,7 +107,8 @@ def settings_from(args: argparse.Namespace) -> Settings:
         raise InputError("<command line>", f"--max-contacts must be 0 or more, found {args.max_contacts}.",
                          "pass 0 (keep every contact) or a positive cap.", "max_contacts")
     # only what was given: a flag left out keeps the preset's value
-    fixed = {k: getattr(args, k) for k in ("seed", "mode", "contact", "join", "dtype", "max_contacts", "first_guess")
+    fixed = {k: getattr(args, k) for k in ("seed", "mode", "contact", "join", "dtype", "max_contacts", "first_guess",
+                                         "placement")
              if getattr(args, k, None) is not None}
     if getattr(args, "warm_start", None) is not None:
         fixed["warm_start"] = args.warm_start == "on"

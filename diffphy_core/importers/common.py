@@ -1,5 +1,5 @@
-"""Helpers shared by the importers: reading array files safely, length-unit detection, intrinsics,
-and recovering a body's camera-frame translation from 2D keypoints (linear least squares).
+"""Helpers shared by the importers: reading array files safely, length-unit detection, intrinsics
+(placing root-relative poses from their 2D keypoints is placement.solve_translations).
 
 Units: metres for 3D, pixels for 2D; intrinsics are (fx, fy, cx, cy) in pixels.
 """
@@ -123,34 +123,3 @@ def image_size(width: int | None, height: int | None, path: Path | str, hint: st
     if w <= 0 or h <= 0:
         raise InputError(path, f"image size must be positive, found {w} x {h}.", hint, "image_size")
     return w, h
-
-
-def solve_translation(points_m: np.ndarray, uv_px: np.ndarray, weights: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
-    """Translation t (3,) in metres so that points + t project onto uv, by linear least squares.
-
-    points_m (K, 3) body points in camera-aligned axes relative to any origin (e.g. hip-centred);
-    uv_px (K, 2); weights (K,) >= 0 (confidences). Multiplying the pinhole equation
-    u = fx (X + tx) / (Z + tz) + cx by the depth makes it linear in t:
-        fx tx - (u - cx) tz = (u - cx) Z - fx X     (and the same for v with fy, cy, Y)
-    which is the algebraic reprojection error VIBE/SPIN minimise for their camera translation.
-    Returns NaN (3,) when fewer than 2 points carry weight or the system is degenerate.
-    """
-    fx, fy, cx, cy = (float(v) for v in intrinsics)
-    X = np.asarray(points_m, np.float64)
-    uv = np.asarray(uv_px, np.float64)
-    w = np.asarray(weights, np.float64)
-    ok = np.isfinite(X).all(-1) & np.isfinite(uv).all(-1) & np.isfinite(w) & (w > 0)
-    if ok.sum() < 2:
-        return np.full(3, np.nan)
-    X, uv, s = X[ok], uv[ok], np.sqrt(w[ok])
-    du, dv = uv[:, 0] - cx, uv[:, 1] - cy
-    zeros, ones = np.zeros_like(du), np.ones_like(du)
-    A = np.concatenate([np.stack([fx * ones, zeros, -du], 1), np.stack([zeros, fy * ones, -dv], 1)]) * np.concatenate([s, s])[:, None]
-    b = np.concatenate([du * X[:, 2] - fx * X[:, 0], dv * X[:, 2] - fy * X[:, 1]]) * np.concatenate([s, s])
-    t, _, rank, _ = np.linalg.lstsq(A, b, rcond=None)
-    return t if rank == 3 else np.full(3, np.nan)
-
-
-def solve_translations(points_m: np.ndarray, uv_px: np.ndarray, weights: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
-    """Per-frame solve_translation: (T, K, 3), (T, K, 2), (T, K) -> (T, 3) metres (NaN rows if unsolvable)."""
-    return np.stack([solve_translation(points_m[t], uv_px[t], weights[t], intrinsics) for t in range(points_m.shape[0])])

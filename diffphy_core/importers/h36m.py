@@ -22,7 +22,7 @@ Units: given by `unit` (m, cm, mm) or detected from the body's extent E (about i
 0.3-3 -> metres, 30-300 -> cm, 300-3000 -> mm (common.length_scale).
 Root-relative poses (pelvis at the origin in every frame, as VideoPose3D and MotionBERT output
 them by default) need the 2D keypoints: the per-frame translation is then solved from them by
-linear least squares (common.solve_translation). 2D keypoints come from `keypoints2d`
+linear least squares (placement.solve_translation). 2D keypoints come from `keypoints2d`
 ((T, 17, 2) or (T, 17, 3) with confidence, pixels) or, if not given, from projecting the 3D with the
 intrinsics (confidence 1).
 """
@@ -33,7 +33,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .. import camera
+from .. import camera, placement
 from ..errors import InputError
 from ..estimates import KinematicEstimates
 from . import common
@@ -93,7 +93,7 @@ def load_h36m(path: Path | str, fps: float | None, width: int | None, height: in
             raise InputError(path, "the poses are root-relative (pelvis at the origin), so their place in the camera frame is unknown.",
                              "pass the 2D keypoints they were lifted from (--keypoints2d FILE.npy, (T, 17, 2) px) "
                              "to solve the translation.", "positions_3d")
-        t = common.solve_translations(j3, uv, conf, K_px)
+        t = placement.solve_translations(j3, uv, conf, K_px)
         j3 = j3 + t[:, None, :]
     if uv is None:
         uv = camera.project(j3, K_px)

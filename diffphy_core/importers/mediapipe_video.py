@@ -27,7 +27,7 @@ sign flip either puts it behind the camera or raises the error to 29-490 px.
 
 The global translation t of each frame is not assumed: it is the least-squares solution of the
 linearised reprojection of (world landmark + t) onto the 2D landmarks, weighted by visibility
-(common.solve_translation), the way the paper places VIBE's root-relative poses. Frames without a
+(placement.solve_translation), the way the paper places VIBE's root-relative poses. Frames without a
 detection get NaN keypoints and confidence 0.
 """
 from __future__ import annotations
@@ -37,7 +37,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .. import skeleton
+from .. import placement, skeleton
 from ..errors import InputError
 from ..estimates import KinematicEstimates
 from . import common
@@ -75,7 +75,7 @@ def from_mediapipe_arrays(keypoints_2d_px: np.ndarray, world_landmarks_3d_m: np.
     detected = np.isfinite(uv).all(-1) & np.isfinite(rel).all(-1)
     vis = np.where(detected, vis, 0.0)
     uv = np.where(detected[..., None], uv, np.nan)
-    t = common.solve_translations(rel, uv, vis, K_px)
+    t = placement.solve_translations(rel, uv, vis, K_px)
     joints = rel + t[:, None, :]
     joints[~detected] = np.nan
     fps = float(np.asarray(fps, np.float64).reshape(-1)[0]) if np.size(fps) else float("nan")

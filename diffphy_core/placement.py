@@ -1,0 +1,154 @@
+"""Where the body is in the camera frame: its translation from the 2D keypoints.
+
+A monocular 3D estimator gets the body's pose right to a few centimetres but its distance from the
+camera only to a few per cent: a person 4.5 m away is placed 10-20 cm too near or too far, and that
+error wanders slowly over a clip. The 2D keypoints pin the distance down: the estimated pose, of a
+known size, projects onto them at one translation only (`solve_translation`, the linear least
+squares VIBE and SPIN use for their camera). `place_by_keypoints` moves each frame's 3D joints to
+that translation and keeps their pose.
+
+Per frame the 2D solve is exact sideways (a pixel is 4-5 mm at 4.5 m) but jitters in depth by
+about 4 cm (2.5 px of keypoint noise on a body 400 px tall). So the depth correction (solved minus
+estimated depth) is smoothed over time (Savitzky-Golay, order 2 over 0.6 s): the error it corrects
+drifts over seconds, not from frame to frame. An estimator whose translation already fits its 2D
+(the importers that place root-relative poses this way, mocap seen by a virtual camera) gets a
+correction of zero and is left as it was. Measured with `diffphy bench accuracy --kinematics-only
+--protocol noisy` (docs/method.md, Placement): the kinematic MPJPE-G fell from 75-353 mm to
+25-51 mm on CMU 02_01 (seeds 0-2), Bandai walk (0, 1) and CMU 131 (3), with the kinematic TV
+unchanged to within 0.1 m; without the smoothing the TV rose by 0.4-1.3 m.
+
+Units: metres in the camera frame (OpenCV axes: x right, y down, z forward), pixels, seconds.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from . import filtering
+
+if TYPE_CHECKING:
+    from .estimates import KinematicEstimates
+
+#: how a clip's 3D joints are placed (Settings.placement): "keypoints" moves them to the
+#: translation their 2D keypoints imply (`place_by_keypoints`); "estimator" keeps the estimator's
+PLACEMENTS = ("keypoints", "estimator")
+#: the depth correction is smoothed by Savitzky-Golay of this order over this window (module docstring)
+DEPTH_WINDOW_S = 0.6
+DEPTH_ORDER = 2
+#: a frame is solved from its 2D keypoints when at least this many carry weight; others take the
+#: correction interpolated from their neighbours
+MIN_POINTS = 4
+#: corrections below this (m) everywhere are the solve's rounding (joints that already fit their
+#: keypoints come out 1e-15 m off) and leave the estimates as they are, bit for bit
+NO_CORRECTION_M = 1e-9
+
+
+def solve_translation(points_m: np.ndarray, uv_px: np.ndarray, weights: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+    """Translation t (3,) in metres so that points + t project onto uv, by linear least squares.
+
+    points_m (K, 3) body points in camera-aligned axes relative to any origin (e.g. hip-centred);
+    uv_px (K, 2); weights (K,) >= 0 (confidences). Multiplying the pinhole equation
+    u = fx (X + tx) / (Z + tz) + cx by the depth makes it linear in t:
+        fx tx - (u - cx) tz = (u - cx) Z - fx X     (and the same for v with fy, cy, Y)
+    which is the algebraic reprojection error VIBE/SPIN minimise for their camera translation.
+    Returns NaN (3,) when fewer than 2 points carry weight or the system is degenerate.
+    """
+    fx, fy, cx, cy = (float(v) for v in intrinsics)
+    X = np.asarray(points_m, np.float64)
+    uv = np.asarray(uv_px, np.float64)
+    w = np.asarray(weights, np.float64)
+    ok = np.isfinite(X).all(-1) & np.isfinite(uv).all(-1) & np.isfinite(w) & (w > 0)
+    if ok.sum() < 2:
+        return np.full(3, np.nan)
+    X, uv, s = X[ok], uv[ok], np.sqrt(w[ok])
+    du, dv = uv[:, 0] - cx, uv[:, 1] - cy
+    zeros, ones = np.zeros_like(du), np.ones_like(du)
+    A = np.concatenate([np.stack([fx * ones, zeros, -du], 1), np.stack([zeros, fy * ones, -dv], 1)]) * np.concatenate([s, s])[:, None]
+    b = np.concatenate([du * X[:, 2] - fx * X[:, 0], dv * X[:, 2] - fy * X[:, 1]]) * np.concatenate([s, s])
+    t, _, rank, _ = np.linalg.lstsq(A, b, rcond=None)
+    return t if rank == 3 else np.full(3, np.nan)
+
+
+def solve_translations(points_m: np.ndarray, uv_px: np.ndarray, weights: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+    """Per-frame solve_translation: (T, K, 3), (T, K, 2), (T, K) -> (T, 3) metres (NaN rows if unsolvable)."""
+    return np.stack([solve_translation(points_m[t], uv_px[t], weights[t], intrinsics) for t in range(points_m.shape[0])])
+
+
+def sideways_given_depth(points_m: np.ndarray, uv_px: np.ndarray, weights: np.ndarray, intrinsics: np.ndarray,
+                         tz_m: np.ndarray) -> np.ndarray:
+    """(T, 2) tx, ty (m) that best project points + (tx, ty, tz) onto uv when the depth tz (T,) is
+    given: the pinhole equation of `solve_translation` with tz fixed is a weighted mean per axis.
+    points (T, K, 3), uv (T, K, 2), weights (T, K); NaN rows where no point carries weight."""
+    fx, fy, cx, cy = (float(v) for v in intrinsics)
+    X = np.asarray(points_m, np.float64)
+    uv = np.asarray(uv_px, np.float64)
+    w = np.asarray(weights, np.float64)
+    w = np.where(np.isfinite(X).all(-1) & np.isfinite(uv).all(-1) & np.isfinite(w) & (w > 0), w, 0.0)
+    Xn, uvn = np.nan_to_num(X), np.nan_to_num(uv)
+    depth = Xn[..., 2] + np.asarray(tz_m, np.float64)[:, None]
+    tx = (w * ((uvn[..., 0] - cx) * depth / fx - Xn[..., 0])).sum(1)
+    ty = (w * ((uvn[..., 1] - cy) * depth / fy - Xn[..., 1])).sum(1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.stack([tx, ty], -1) / w.sum(1)[:, None]
+
+
+def keypoint_corrections_m(est: KinematicEstimates) -> np.ndarray:
+    """(T, 3) m: how far each frame's 3D joints move so that they project onto their 2D keypoints
+    (the depth part smoothed over time; module docstring). Frames that cannot be solved (fewer than
+    MIN_POINTS keypoints with weight, a bad frame) take the correction of their neighbours,
+    interpolated (held at the ends); a frame without 3D joints gets NaN. All zeros when no frame
+    can be solved."""
+    j = np.asarray(est.joints_3d, np.float64)
+    T = j.shape[0]
+    finite3 = np.isfinite(j).all(-1)
+    with np.errstate(invalid="ignore"):
+        centre = np.where(finite3[..., None], j, 0.0).sum(1) / finite3.sum(1)[:, None]  # (T, 3), NaN if none
+    rel = j - centre[:, None]
+    uv = np.asarray(est.keypoints_2d, np.float64)
+    w = np.where(finite3 & np.isfinite(uv).all(-1), np.nan_to_num(np.asarray(est.confidence_2d, np.float64)), 0.0)
+    w[est.bad_mask()] = 0.0
+    solvable = ((w > 0).sum(1) >= MIN_POINTS) & np.isfinite(centre).all(-1)
+    t = np.full((T, 3), np.nan)
+    t[solvable] = solve_translations(rel[solvable], uv[solvable], w[solvable], est.intrinsics)
+    solvable &= np.isfinite(t).all(-1) & (t[:, 2] > 0)
+    if not solvable.any():
+        return np.where(np.isfinite(centre), 0.0, np.nan)
+    frames = np.arange(T)
+    dz = np.where(solvable, t[:, 2] - centre[:, 2], np.nan)
+    if solvable.sum() > DEPTH_ORDER + 1:
+        fps = float(est.fps)
+        m = int(np.floor(0.5 * DEPTH_WINDOW_S * fps + 1e-9))
+        if 2 * m + 1 >= DEPTH_ORDER + 2:
+            dz = filtering.savgol(dz, fps, window_s=DEPTH_WINDOW_S, order=DEPTH_ORDER)
+    dz = np.interp(frames, frames[solvable], dz[solvable])
+    tz = centre[:, 2] + dz
+    sideways = sideways_given_depth(rel, uv, w, est.intrinsics, tz)
+    dxy = sideways - centre[:, :2]
+    ok_xy = solvable & np.isfinite(dxy).all(-1)
+    dxy = np.stack([np.interp(frames, frames[ok_xy], dxy[ok_xy, i]) for i in range(2)], -1) if ok_xy.any() else np.zeros((T, 2))
+    corr = np.concatenate([dxy, dz[:, None]], -1)
+    corr[~np.isfinite(centre).all(-1)] = np.nan
+    return corr
+
+
+def place_by_keypoints(est: KinematicEstimates) -> KinematicEstimates:
+    """A copy of est whose 3D joints are moved, frame by frame, to where their 2D keypoints put
+    them (`keypoint_corrections_m`); their pose, the 2D keypoints and everything else are kept."""
+    corr = np.nan_to_num(keypoint_corrections_m(est))
+    if np.abs(corr).max(initial=0.0) < NO_CORRECTION_M:
+        return est
+    j = np.asarray(est.joints_3d, np.float64) + corr[:, None, :]
+    return dataclasses.replace(est, joints_3d=j)
+
+
+def placed(est: KinematicEstimates, placement: str) -> KinematicEstimates:
+    """est placed as `placement` (one of PLACEMENTS) says."""
+    from .errors import InputError
+
+    if placement == "keypoints":
+        return place_by_keypoints(est)
+    if placement == "estimator":
+        return est
+    raise InputError(None, f"unknown placement {placement!r}.", f"use one of {', '.join(PLACEMENTS)}.", "placement")

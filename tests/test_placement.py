@@ -1,0 +1,116 @@
+"""placement: the body's camera-frame translation from its 2D keypoints, checked against hand-made
+geometry (a rigid body at a known place, pinhole projections computed here)."""
+import numpy as np
+import pytest
+
+from diffphy_core import placement
+from diffphy_core.errors import InputError
+from diffphy_core.estimates import KinematicEstimates
+
+K = np.array([1000.0, 1100.0, 320.0, 240.0])
+FPS = 30.0
+
+
+def _project(p, k=K):
+    return np.stack([k[0] * p[..., 0] / p[..., 2] + k[2], k[1] * p[..., 1] / p[..., 2] + k[3]], -1)
+
+
+def _body(rng, n=17):
+    """n points of a 1.7 m tall, 0.4 m wide, 0.3 m deep body, centred (x right, y down, z away)."""
+    return rng.uniform([-0.2, -0.9, -0.15], [0.2, 0.8, 0.15], size=(n, 3))
+
+
+def _walk(T=90, seed=0):
+    """(T, 17, 3) a body walking diagonally away from the camera, 4.5 m off, swaying its arms."""
+    rng = np.random.default_rng(seed)
+    X = _body(rng)
+    t = np.arange(T) / FPS
+    path = np.stack([0.3 * t - 0.4, 0.02 * np.sin(2 * np.pi * t), 4.5 + 0.6 * t], -1)
+    pose = X[None] + 0.05 * np.sin(2 * np.pi * t)[:, None, None] * rng.normal(size=(1, 17, 3))
+    return pose + path[:, None]
+
+
+def _estimates(joints_3d, uv, conf=None):
+    T = joints_3d.shape[0]
+    conf = np.full((T, 17), 0.9) if conf is None else conf
+    return KinematicEstimates(fps=FPS, image_size=(640, 480), intrinsics=K, convention="coco17",
+                              keypoints_2d=uv, confidence_2d=conf, joints_3d=joints_3d)
+
+
+def _off_in_depth(truth, frac):
+    """truth moved along the ray to its centre by frac (T,) of the centre's distance (an estimator's depth error)."""
+    c = truth.mean(1, keepdims=True)
+    return truth + frac[:, None, None] * c
+
+
+def test_solve_translation_recovers_known_translation():
+    rng = np.random.default_rng(0)
+    X = _body(rng, 33)
+    t_true = np.array([0.4, -0.3, 3.7])
+    t = placement.solve_translation(X, _project(X + t_true), np.ones(33), K)
+    assert np.linalg.norm(t - t_true) < 1e-9
+    # noisy pixels (1 px) still give the translation to well under 1 cm
+    uv = _project(X + t_true) + rng.normal(0, 1.0, (33, 2))
+    assert np.linalg.norm(placement.solve_translation(X, uv, np.ones(33), K) - t_true) < 0.01
+    assert np.isnan(placement.solve_translation(X[:1], uv[:1], np.ones(1), K)).all()
+
+
+def test_a_depth_error_that_drifts_is_removed():
+    truth = _walk()
+    T = truth.shape[0]
+    t = np.arange(T) / FPS
+    frac = 0.03 + 0.01 * np.sin(0.5 * t)  # 13.5 cm too far, wandering by 4.5 cm over the clip
+    est = _estimates(_off_in_depth(truth, frac), _project(truth))
+    out = placement.place_by_keypoints(est)
+    err = np.linalg.norm(out.joints_3d - truth, axis=-1)
+    assert np.linalg.norm(est.joints_3d - truth, axis=-1).mean() > 0.1
+    assert err.max() < 0.002  # m
+    np.testing.assert_array_equal(out.keypoints_2d, est.keypoints_2d)
+
+
+def test_keypoint_jitter_is_smoothed_out_of_the_depth():
+    """2.5 px of keypoint noise: a per-frame solve's depth jitters by centimetres; the placed depth
+    is at least twice as close to the truth, and the sideways position within 5 mm of it (rms)."""
+    truth = _walk(seed=1)
+    T = truth.shape[0]
+    rng = np.random.default_rng(2)
+    uv = _project(truth) + rng.normal(0, 2.5, (T, 17, 2))
+    est = _estimates(_off_in_depth(truth, np.full(T, -0.025)), uv)
+    out = placement.place_by_keypoints(est)
+    c_true, c_out = truth.mean(1), out.joints_3d.mean(1)
+    per_frame = placement.solve_translations(est.joints_3d - est.joints_3d.mean(1, keepdims=True), uv, est.confidence_2d, K)
+    raw_rms = np.sqrt(np.mean((per_frame[:, 2] - c_true[:, 2]) ** 2))
+    rms = np.sqrt(np.mean((c_out[:, 2] - c_true[:, 2]) ** 2))
+    assert raw_rms > 0.01 and rms < 0.5 * raw_rms
+    assert np.sqrt(np.mean((c_out[:, :2] - c_true[:, :2]) ** 2)) < 0.005
+
+
+def test_joints_that_already_fit_their_keypoints_stay_where_they_are():
+    truth = _walk(seed=3)
+    est = _estimates(truth, _project(truth))
+    assert placement.place_by_keypoints(est) is est  # not even moved by rounding
+
+
+def test_frames_without_enough_keypoints_take_their_neighbours_correction():
+    truth = _walk(seed=4)
+    T = truth.shape[0]
+    est3d = _off_in_depth(truth, np.full(T, 0.03))
+    conf = np.full((T, 17), 0.9)
+    conf[40:44, 3:] = 0.0  # 3 keypoints left: too few to solve
+    j = est3d.copy()
+    j[60] = np.nan  # no 3D at all: stays NaN
+    out = placement.place_by_keypoints(_estimates(j, _project(truth), conf)).joints_3d
+    assert np.isnan(out[60]).all()
+    keep = np.ones(T, bool)
+    keep[60] = False
+    assert np.linalg.norm(out[keep] - truth[keep], axis=-1).max() < 0.003
+
+
+def test_placement_names_its_choices():
+    truth = _walk(T=12)
+    est = _estimates(_off_in_depth(truth, np.full(12, 0.05)), _project(truth))
+    assert placement.placed(est, "estimator") is est
+    # the correction grows as the body walks away; an order-2 fit of it is within 0.1 mm
+    assert np.abs(placement.placed(est, "keypoints").joints_3d - truth).max() < 1e-4
+    with pytest.raises(InputError, match="placement"):
+        placement.placed(est, "gps")
