@@ -16,7 +16,7 @@ import pytest
 
 from app import auth, main, meshes, panels, studio, uploads, worker
 from app.state import RunStatus
-from diffphy_core import body
+from diffphy_core import body, placement
 from diffphy_core.errors import InputError
 
 N_FRAMES = 12
@@ -763,6 +763,7 @@ def test_advanced_fields_have_labels_units_and_hints():
     assert panels.ADVANCED_FIELDS["sim_dt_s"][0] == "Sim step (s)"
     choices = panels.ADVANCED_CHOICES
     assert choices["join"][1] == optimize.JOINS and choices["first_guess"][1] == optimize.FIRST_GUESSES
+    assert choices["placement"][1] == placement.PLACEMENTS
     assert set(choices["mode"][1]) == {"auto", "sequential", "parallel"}
     for name, (_, options, hint) in choices.items():
         assert getattr(defaults, name) in options and hint
@@ -777,6 +778,44 @@ def test_advanced_dropdowns_set_the_settings(studio_no_browser):
     assert st.session.edits.settings["join"] == "soft" and st.session.edits.settings["basin_steps"] == 3
     assert type(st.session.edits.settings["basin_steps"]) is int
     assert worker.window_plan(12, 30.0, st.session.edits.settings) is not None
+
+
+def test_the_placement_dropdown_prepares_the_kinematic_track_again(tmp_path):
+    """An estimator 10 % too far: by default the studio shows the person where the 2D keypoints put
+    them (the clip's truth, 3.5 m - 0.2 m/s t from the camera); Placement "estimator" shows the
+    estimator's distance; undo goes back."""
+    import viser
+
+    from diffphy_core import estimates
+    from diffphy_core.session import Session
+
+    clip = make_clip(tmp_path / "clip")
+    est = estimates.load(clip / "estimates.npz")
+    centre = est.joints_3d.mean(1, keepdims=True)
+    estimates.save(dataclasses.replace(est, joints_3d=est.joints_3d + 0.1 * centre), clip / "far.npz")
+    session = Session.create(tmp_path / "proj", estimates_path=clip / "far.npz", video_path=clip / "video.mp4")
+    server = viser.ViserServer(host="127.0.0.1", port=8491, verbose=False)
+    try:
+        st = studio.Studio(server, session, max_upload_bytes=1_000_000)
+        t = np.arange(st.tracks.n_frames) / 30.0
+
+        def distance_error_m():
+            cam = st.tracks.world_from_camera[:3, 3]
+            d = np.linalg.norm(st.tracks.kin_landmarks.mean(1) - cam, axis=-1)
+            return np.median(d - np.hypot(3.5 - 0.2 * t, 0.0)), d
+
+        err, _ = distance_error_m()
+        assert st.tracks.placement == "keypoints" and abs(err) < 0.05
+        _user_moves(st.panels.advanced["placement"], "estimator")
+        assert st.session.edits.settings["placement"] == "estimator" and st.tracks.placement == "estimator"
+        err, _ = distance_error_m()
+        assert err > 0.25  # 10 % of 3.5 m
+        st.session.undo()
+        err, _ = distance_error_m()
+        assert st.tracks.placement == "keypoints" and abs(err) < 0.05
+        st.tick()
+    finally:
+        server.stop()
 
 
 def test_box_under_the_feet_of_this_frame(studio_no_browser):
