@@ -14,8 +14,9 @@ drifts over seconds, not from frame to frame. An estimator whose translation alr
 (the importers that place root-relative poses this way, mocap seen by a virtual camera) gets a
 correction of zero and is left as it was. Measured with `diffphy bench accuracy --kinematics-only
 --protocol noisy` (docs/method.md, Placement): the kinematic MPJPE-G fell from 75-353 mm to
-25-51 mm on CMU 02_01 (seeds 0-2), Bandai walk (0, 1) and CMU 131 (3), with the kinematic TV
-unchanged to within 0.1 m; without the smoothing the TV rose by 0.4-1.3 m.
+25-51 mm on CMU 02_01 (seeds 0-2), Bandai walk (0, 1) and CMU 131 (3), its TV at most 0.03 m
+higher (0.32 m lower on one); without the smoothing the TV rose by 0.4-1.3 m. The physics rows
+of CMU 02_01 seeds 0-2 went from 182.7 / 68.6 / 96.3 to 40.6 / 49.3 / 47.8 mm (README, Accuracy).
 
 Units: metres in the camera frame (OpenCV axes: x right, y down, z forward), pixels, seconds.
 """
