@@ -27,6 +27,14 @@ if TYPE_CHECKING:
 logging.getLogger("mujoco").setLevel(logging.ERROR)
 
 
+#: resistance of a contact to twisting about its normal, as a length: torque <= this x normal force
+#: (MuJoCo's condim 4; 0 = point contacts, condim 3). A point contact has none, so a body standing
+#: on one capsule spun freely about the vertical (on a hop clip its heading drifted 50-70 degrees
+#: off the mocap's). A sole's patch of radius a under Coulomb friction mu resists up to
+#: (2/3) mu a N: 0.02 m for a ~ 4 cm at mu 0.8
+TORSIONAL_FRICTION_M = 0.02
+
+
 @dataclasses.dataclass(frozen=True)
 class SimOptions:
     """Simulation constants. Defaults: the paper's kp/kd and ground friction, MJX Newton solver
@@ -41,6 +49,7 @@ class SimOptions:
     ls_iterations: int = 4
     armature: float = 0.01  # kg m^2, stabilises the light distal links at ms steps
     friction: float = 0.8
+    torsional_friction_m: float = TORSIONAL_FRICTION_M
     contact: str = "all"  # which capsules collide with the world: body.CONTACT_SETS
     # MJX only: keep the max_contacts deepest contact points per step (0 = every capsule-world pair,
     # two points per capsule). The constraint rows MJX solves scale with it; MuJoCo C ignores it, so
@@ -83,15 +92,16 @@ def build_spec(body: BodyShape, scene: Scene, options: SimOptions) -> mujoco.MjS
     # contact time constant at MuJoCo's stable minimum (2 steps, >= 4 ms): the default 20 ms lets an
     # impact sink 2-3 cm into the ground, 4 ms about 1 cm
     solref = [max(2 * options.dt_s, 0.004), 1.0]
+    # torsional friction (condim 4) where the world is touched: see SimOptions.torsional_friction_m
+    world = dict(contype=0, conaffinity=1, solref=solref, condim=4 if options.torsional_friction_m > 0 else 3,
+                 friction=[scene.friction, options.torsional_friction_m, 0.0001])
     spec.worldbody.add_geom(name="ground", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[50, 50, 0.1],
-                            contype=0, conaffinity=1, friction=[scene.friction, 0.005, 0.0001],
-                            solref=solref, rgba=[0.8, 0.8, 0.8, 1])
+                            rgba=[0.8, 0.8, 0.8, 1], **world)
     for i, b in enumerate(scene.boxes):
         b.validate()
         spec.worldbody.add_geom(name=f"box_{i}_{b.name}", type=mujoco.mjtGeom.mjGEOM_BOX,
                                 pos=list(b.center_m), quat=list(b.quat_wxyz), size=list(b.half_size_m),
-                                contype=0, conaffinity=1, friction=[scene.friction, 0.005, 0.0001],
-                                solref=solref, rgba=[0.6, 0.45, 0.3, 1])
+                                rgba=[0.6, 0.45, 0.3, 1], **world)
     return spec
 
 
