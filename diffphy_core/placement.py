@@ -144,6 +144,26 @@ def place_by_keypoints(est: KinematicEstimates) -> KinematicEstimates:
     return dataclasses.replace(est, joints_3d=j)
 
 
+#: corrections below this (m, median over frames) are not worth telling the user about
+REPORT_M = 0.01
+
+
+def correction_summary(est: KinematicEstimates) -> str | None:
+    """One line for the user on how far `place_by_keypoints` moves est's joints (median over frames
+    of the depth and the sideways parts, cm), or None when both medians are under REPORT_M."""
+    corr = keypoint_corrections_m(est)
+    ok = np.isfinite(corr).all(-1)
+    if not ok.any():
+        return None
+    depth = float(np.median(corr[ok, 2]))
+    side = float(np.median(np.linalg.norm(corr[ok, :2], axis=-1)))
+    if abs(depth) < REPORT_M and side < REPORT_M:
+        return None
+    way = "nearer the camera" if depth < 0 else "farther from the camera"
+    return (f"placement: the 2D keypoints put the body {abs(depth) * 100:.1f} cm {way} than the estimates do "
+            f"and {side * 100:.1f} cm sideways (medians over frames); --placement estimator keeps the estimates' own")
+
+
 def placed(est: KinematicEstimates, placement: str) -> KinematicEstimates:
     """est placed as `placement` (one of PLACEMENTS) says."""
     from .errors import InputError

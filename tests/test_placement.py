@@ -114,3 +114,15 @@ def test_placement_names_its_choices():
     assert np.abs(placement.placed(est, "keypoints").joints_3d - truth).max() < 1e-4
     with pytest.raises(InputError, match="placement"):
         placement.placed(est, "gps")
+
+
+def test_the_user_is_told_how_far_the_keypoints_moved_the_body():
+    truth = _walk(seed=5)
+    T = truth.shape[0]
+    far = _estimates(_off_in_depth(truth, np.full(T, 0.03)), _project(truth))
+    moved = placement.correction_summary(far)
+    # the centre is 4.5-5.4 m away, so 3 % of it is 13.5-16.2 cm; the keypoints put the body nearer
+    depth_cm = float(moved.split(" cm nearer")[0].split()[-1])
+    true_cm = 100 * np.median(0.03 * truth.mean(1)[:, 2])  # the error moved the centre by 3 % of it
+    assert abs(depth_cm - true_cm) < 0.2 and "--placement estimator" in moved
+    assert placement.correction_summary(_estimates(truth, _project(truth))) is None

@@ -50,7 +50,7 @@ class TerminalProgress:
 
 def run(args: argparse.Namespace) -> int:
     from .. import estimates as est_mod
-    from .. import metrics, pipeline, plausibility
+    from .. import metrics, pipeline, placement, plausibility
     from ..body import body_from_estimates
 
     if args.device == "cpu":
@@ -86,6 +86,8 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.time()
     body = body_from_estimates(est, args.height, args.mass) if (args.height or args.mass) else None
     setup = pipeline.prepare(est, body=body, placement=settings.placement)
+    if settings.placement == "keypoints" and (moved := placement.correction_summary(est)):
+        print(moved, file=sys.stderr)
     for w in plausibility.check_ground(setup, est, args.estimates):
         print(f"warning: {w}", file=sys.stderr)
     bar = TerminalProgress(settings.iterations, settings.basin_steps)
