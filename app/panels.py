@@ -7,7 +7,7 @@ import numpy as np
 import viser
 import viser.uplot as uplot
 
-from diffphy_core import optimize
+from diffphy_core import optimize, placement
 
 #: advanced settings shown as number fields: name -> (label, step, min, hover text); defaults come
 #: from the default preset (optimize.PRESETS). Labels say the unit; the loss symbols are those of
@@ -65,7 +65,7 @@ ADVANCED_CHOICES = {
     "first_guess": ("First guess", ("contact", "kinematic"),
                     "where each window's PD targets start: contact = kinematic targets plus a contact-aware "
                     "inverse dynamics; kinematic = the kinematic targets alone (the paper)"),
-    "placement": ("Placement", ("keypoints", "estimator"),
+    "placement": ("Placement", placement.PLACEMENTS,
                   "where the 3D joints sit in the camera frame: keypoints = the translation their 2D keypoints "
                   "imply (an estimator's distance is off by per cent); estimator = the estimates' own"),
     "mode": ("Window mode", ("auto", "sequential", "parallel"),

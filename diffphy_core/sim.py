@@ -70,6 +70,12 @@ class SimOptions:
     solver_gradient: str = "implicit"
 
 
+def world_contact(friction: float, torsional_friction_m: float = TORSIONAL_FRICTION_M) -> dict:
+    """condim and friction of the world's geoms (ground, boxes) that the body's capsules touch:
+    Coulomb friction, torsion (condim 4 unless torsional_friction_m is 0) and MuJoCo's rolling default."""
+    return dict(condim=4 if torsional_friction_m > 0 else 3, friction=[float(friction), torsional_friction_m, 0.0001])
+
+
 def build_spec(body: BodyShape, scene: Scene, options: SimOptions) -> mujoco.MjSpec:
     """MjSpec of body + ground plane (z = 0) + scene boxes, with options applied."""
     import mujoco
@@ -92,9 +98,8 @@ def build_spec(body: BodyShape, scene: Scene, options: SimOptions) -> mujoco.MjS
     # contact time constant at MuJoCo's stable minimum (2 steps, >= 4 ms): the default 20 ms lets an
     # impact sink 2-3 cm into the ground, 4 ms about 1 cm
     solref = [max(2 * options.dt_s, 0.004), 1.0]
-    # torsional friction (condim 4) where the world is touched: see SimOptions.torsional_friction_m
-    world = dict(contype=0, conaffinity=1, solref=solref, condim=4 if options.torsional_friction_m > 0 else 3,
-                 friction=[scene.friction, options.torsional_friction_m, 0.0001])
+    world = dict(contype=0, conaffinity=1, solref=solref,
+                 **world_contact(scene.friction, options.torsional_friction_m))
     spec.worldbody.add_geom(name="ground", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[50, 50, 0.1],
                             rgba=[0.8, 0.8, 0.8, 1], **world)
     for i, b in enumerate(scene.boxes):

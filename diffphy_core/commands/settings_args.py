@@ -26,6 +26,7 @@ WEIGHTS = {"w_root": "w-root", "w_joint": "w-joint", "w_image": "w-image", "w_li
 
 def add(p: argparse.ArgumentParser) -> None:
     from ..optimize import DEFAULT_PRESET, PRESETS
+    from ..placement import PLACEMENTS
 
     paper = PRESETS["paper"]
     p.add_argument("--preset", choices=tuple(PRESETS), default=DEFAULT_PRESET,
@@ -71,7 +72,7 @@ def add(p: argparse.ArgumentParser) -> None:
                         "more than this (m; 0 = off)")
     p.add_argument("--guard-rounds", type=int,
                    help="fall guard: at most this many more local searches per window, each from its best point (0 = off)")
-    p.add_argument("--placement", choices=("keypoints", "estimator"),
+    p.add_argument("--placement", choices=PLACEMENTS,
                    help="where the 3D joints sit in the camera frame: keypoints (default; the translation their "
                         "2D keypoints imply, its depth smoothed over 0.6 s) or estimator (the estimates' own)")
     p.add_argument("--dtype", choices=("float64", "float32"),

@@ -15,7 +15,7 @@ import numpy as np
 
 from .. import body as body_mod
 from .. import skeleton
-from ..sim import TORSIONAL_FRICTION_M
+from ..sim import world_contact
 from .frames import sample_track
 
 if TYPE_CHECKING:
@@ -32,19 +32,18 @@ def scene_spec(result: ReconstructionResult) -> mujoco.MjSpec:
 
     spec = body_mod.body_spec(result.body, friction=float(result.scene.friction))
     spec.modelname = "diffphy_scene"
-    # the simulation's contacts: Coulomb friction and torsion (sim.TORSIONAL_FRICTION_M, condim 4)
-    fr = [float(result.scene.friction), TORSIONAL_FRICTION_M, 0.0001]
+    contact = world_contact(result.scene.friction)  # the simulation's friction and torsion
     spec.worldbody.add_light(name="sun", pos=[0.0, 0.0, 5.0], dir=[0.0, 0.0, -1.0], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
     # body capsules have contype 1, conaffinity 0: static geoms take conaffinity 1 so they collide
     spec.worldbody.add_geom(name="ground", type=mujoco.mjtGeom.mjGEOM_PLANE,
                             size=[GROUND_HALF_SIZE_M, GROUND_HALF_SIZE_M, 0.1], contype=0, conaffinity=1,
-                            friction=fr, condim=4, rgba=[0.55, 0.57, 0.6, 1.0])
+                            rgba=[0.55, 0.57, 0.6, 1.0], **contact)
     for k, box in enumerate(result.scene.boxes):
         q = np.asarray(box.quat_wxyz, float)
         spec.worldbody.add_geom(name=f"box_{k}_{box.name}", type=mujoco.mjtGeom.mjGEOM_BOX,
                                 pos=[float(v) for v in box.center_m], quat=(q / np.linalg.norm(q)).tolist(),
                                 size=[float(v) for v in box.half_size_m], contype=0, conaffinity=1,
-                                friction=fr, condim=4, rgba=[0.35, 0.5, 0.8, 1.0])
+                                rgba=[0.35, 0.5, 0.8, 1.0], **contact)
     return spec
 
 
