@@ -33,6 +33,9 @@ class Settings:
     w_jerk: float = 0.0  # jerk of the simulated landmarks (losses.jerk_loss; ours)
     w_root_vel: float = 0.0  # root velocity against the kinematic root's (losses.root_velocity_loss; ours)
     w_landmark: float = 0.0  # world landmark positions against the kinematic ones (losses.landmark_loss; ours)
+    # passes of the binomial low-pass [1, 2, 1] / 4 over frames that the PD-target offsets go
+    # through before they drive the body (sim.lowpass_knots; 0 = off, the paper's free knots)
+    target_lowpass: int = 0
     seed: int = 0
     basin_stepsize_rad: float = 0.05  # std of the basin-hopping perturbation of the PD targets
     basin_temperature: float = 0.05  # Metropolis temperature, relative to the current loss

@@ -131,6 +131,18 @@ def interpolate_knots(knots: np.ndarray | jax.Array, steps_per_knot: int) -> np.
     return seg.reshape((-1,) + knots.shape[1:])
 
 
+def lowpass_knots(knots: np.ndarray | jax.Array, passes: int) -> np.ndarray | jax.Array:
+    """knots (K+1, ...) filtered `passes` times over the knot axis by the binomial kernel
+    [1, 2, 1] / 4, the end knots repeated (numpy or JAX). The kernel passes a constant and a ramp
+    unchanged inside the window and removes a frame-to-frame alternation entirely: the PD targets
+    the search sets per frame cannot jerk from one frame to the next (docs/method.md, PD targets)."""
+    xp = quat._xp(knots)
+    for _ in range(passes):
+        padded = xp.concatenate([knots[:1], knots, knots[-1:]], 0)
+        knots = 0.25 * padded[:-2] + 0.5 * padded[1:-1] + 0.25 * padded[2:]
+    return knots
+
+
 DTYPES = ("float64", "float32")
 
 

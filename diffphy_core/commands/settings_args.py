@@ -18,6 +18,8 @@ POSITIVE = {"window_steps": "window-steps", "basin_steps": "basin-steps", "itera
 BATCHING = {"basin_candidates": "basin-candidates", "line_search_trials": "line-search-trials"}
 #: the fall guard (>= 0; 0 = off)
 GUARD = {"guard_root_m": "guard-root-m", "guard_rounds": "guard-rounds"}
+#: the PD targets' low-pass (>= 0; 0 = off)
+LOWPASS = {"target_lowpass": "target-lowpass"}
 #: loss weights (>= 0)
 WEIGHTS = {"w_root": "w-root", "w_joint": "w-joint", "w_image": "w-image", "w_limit": "w-limit",
            "w_slide": "w-slide", "w_smooth": "w-smooth", "w_jerk": "w-jerk",
@@ -50,6 +52,8 @@ def add(p: argparse.ArgumentParser) -> None:
     for field, flag in WEIGHTS.items():
         p.add_argument(f"--{flag}", dest=field, type=float,
                        help=f"weight of the {field[2:]} loss (paper {getattr(paper, field):g})")
+    p.add_argument("--target-lowpass", dest="target_lowpass", type=int,
+                   help="passes of a [1, 2, 1] / 4 low-pass over frames on the PD-target offsets (0 = off)")
     p.add_argument("--seed", type=int, help="random seed of basin hopping (default 0)")
     p.add_argument("--mode", choices=("auto", "sequential", "parallel"),
                    help="windows in order (auto, the default: one continuous simulation) or all at once (parallel: batched, soft joins that jump)")
@@ -96,7 +100,7 @@ def settings_from(args: argparse.Namespace) -> Settings:
             raise InputError("<command line>", f"--{WEIGHTS[name]} must be 0 or more, found {v}.",
                              "pass a non-negative weight.", name)
     given.update({k: v for k, v in weights.items() if v is not None})
-    for flags, zero in ((BATCHING, "auto"), (GUARD, "off")):
+    for flags, zero in ((BATCHING, "auto"), (GUARD, "off"), (LOWPASS, "off")):
         for name, flag in flags.items():
             v = getattr(args, name, None)
             if v is not None and v < 0:
