@@ -52,7 +52,7 @@ ADVANCED_FIELDS = {
                    "weight of L_p: mean squared world distance (m²) of the simulated to the kinematic landmarks; 0 = off"),
     "target_lowpass": ("PD-target low-pass (passes)", 1, 0,
                        "passes of a [1, 2, 1] / 4 filter over frames on the PD-target offsets, so the targets "
-                       "cannot jerk from one frame to the next; 0 = off (free per-frame targets)"),
+                       "cannot jerk from one frame to the next (default 1); 0 = off (free per-frame targets, the paper)"),
     "guard_root_m": ("Fall guard distance (m)", 0.01, 0.0,
                      "a window whose simulated root leaves the kinematic root by more than this is searched again; 0 = off"),
     "guard_rounds": ("Fall guard rounds", 1, 0,

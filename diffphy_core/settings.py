@@ -122,11 +122,17 @@ class Settings:
 #:   against 37.0 mm on 4 s of Bandai walk.)
 #: - lookahead_s 0.133 (4 frames at 30 fps, 8 at 60; it was a count of 4 frames): Pose2Sim (60
 #:   fps) cam01-04 MPJPE-G 433.0 / 365.6 / 270.3 / 268.7 -> 189.8 / 339.8 / 241.7 / 214.4 mm.
+#: - target_lowpass 1 (one [1, 2, 1] / 4 pass over frames on the PD-target offsets): the searched
+#:   targets jerked 4x as much as the kinematic rotations (median third difference 0.039 against
+#:   0.010 rad on clean CMU 02_01), and the body's joints 2x; with the pass 0.014 and 1.2x. One run
+#:   each, clean, CMU walk / Bandai walk / Bandai run: MPJPE-G 23.2 / 53.9 / 34.8 -> 18.4 / 38.9 /
+#:   28.3 mm, TV 0.341 / 0.349 / 0.391 -> 0.280 / 0.328 / 0.447, foot skate 0.0 / 4.2 / 2.4 -> 0.0 /
+#:   5.0 / 3.7 %. Two passes on CMU: 19.8 mm, TV 0.288.
 PRESETS: dict[str, Settings] = {
     "paper": Settings(),
     "fast": Settings(window_steps=101, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0,
                      w_root=100.0, w_joint=1.0, w_slide=1000.0, w_smooth=0.1, w_root_vel=10.0, w_jerk=10.0,
-                     w_landmark=100.0, guard_root_m=0.05, guard_rounds=4),
+                     w_landmark=100.0, guard_root_m=0.05, guard_rounds=4, target_lowpass=1),
 }
 #: what `diffphy reconstruct`, the studio and the benches use unless told otherwise: the paper's
 #: constants take hours per clip on a CPU, and on the clean accuracy bench "fast" was also the more
