@@ -42,6 +42,8 @@ def test_the_default_preset_is_the_one_the_readme_names():
     (r"more than (\d+) cm at any of its frames is searched again, up to (\d+) more local",
      lambda m: (float(m[1]) / 100, int(m[2])) == (FAST.guard_root_m, FAST.guard_rounds)),
     (r"solver runs up to (\d+) iterations per step", lambda m: int(m[1]) == FAST.solver_iterations),
+    (r"passes of \[1, 2, 1\] / 4 \((\d+) in `fast`, none in `paper`\)",
+     lambda m: (int(m[1]), PAPER.target_lowpass) == (FAST.target_lowpass, 0)),
     (r"the paper's\s+1 ms steps, (\d+)-step windows, (\d+) × (\d+), kp (\d+) / kd (\d+)",
      lambda m: [float(v) for v in m.groups()] == [PAPER.window_steps, PAPER.basin_steps, PAPER.iterations,
                                                   PAPER.kp, PAPER.kd]),
