@@ -66,47 +66,13 @@ def clean_kinematics(qpos: np.ndarray, jump_rad: float = 0.3) -> tuple[np.ndarra
     return q, bad
 
 
-#: half the span (s) of the local fits that give the kinematic velocities (smoothed_qvel): the
-#: root's (a heavy body's velocity changes slowly) and the joints' (a swinging knee's does not; a
-#: quadratic over +-0.1 s bends a 1 Hz swing's peak velocity by 5 % mid-clip, 12 % at its ends)
-QVEL_ROOT_HALF_SPAN_S = 0.2
-QVEL_JOINT_HALF_SPAN_S = 0.1
+def smoothed_qvel(qpos: np.ndarray, fps: float, sigma_frames: float = 1.5) -> np.ndarray:
+    """Finite-difference velocities (T, 54), low-passed over time: the initial state's velocity
+    should not inherit the estimator's per-frame jitter (12 mm at 30 fps is 0.4 m/s of noise)."""
+    from scipy.ndimage import gaussian_filter1d
 
-
-def _local_quadratic_slopes(q: np.ndarray, fps: float, half_span: int) -> np.ndarray:
-    """(T, 54): at each frame, the slope of a least-squares quadratic in time fitted to the pose's
-    differences from that frame (finite_difference_qvel's layout) over frames t +- half_span, the
-    window shifted inward at the ends."""
-    T = q.shape[0]
-    n = min(2 * half_span + 1, T)
-    rots = np.concatenate([q[:, 3:7][:, None], q[:, 7:].reshape(T, -1, 4)], 1)  # (T, 17, 4)
-    out = np.empty((T, 6 + 3 * skeleton.N_JOINTS))
-    for t in range(T):
-        lo = min(max(t - half_span, 0), T - n)
-        s = np.arange(lo, lo + n)
-        tau = (s - t) / fps
-        A = np.stack([np.ones(n), tau, tau * tau], 1)
-        lin = q[s, :3] - q[t, :3]
-        ang = quat.log(quat.mul(quat.conj(rots[t])[None], rots[s])).reshape(n, -1)
-        out[t] = np.linalg.lstsq(A, np.concatenate([lin, ang], 1), rcond=None)[0][1]
-    return out
-
-
-def smoothed_qvel(qpos: np.ndarray, fps: float, root_half_span_s: float = QVEL_ROOT_HALF_SPAN_S,
-                  joint_half_span_s: float = QVEL_JOINT_HALF_SPAN_S) -> np.ndarray:
-    """(T, 54) velocities of poses (T, 71) at fps, in finite_difference_qvel's layout: at each frame
-    the slope of a quadratic fitted to the pose over the frames within +-half a span (the root's,
-    the joints'), shifted inward at the clip's ends (Savitzky-Golay with a quaternion-aware
-    difference, log(q_t^-1 q_s) as mj_differentiatePos takes it). The first window starts from
-    frame 0's velocity, so that velocity must not carry the estimator's jitter: a one-sided
-    difference passes 12 mm of noise at 30 fps as 0.5 m/s, and a body set spinning by a noisy
-    root rotation cannot stop without the ground (docs/method.md, Kinematic velocities)."""
-    q = np.asarray(qpos, dtype=np.float64)
-    if q.shape[0] < 4:
-        return retarget.finite_difference_qvel(q, 1.0 / fps)
-    root = _local_quadratic_slopes(q, fps, max(1, int(round(root_half_span_s * fps))))
-    joints = _local_quadratic_slopes(q, fps, max(1, int(round(joint_half_span_s * fps))))
-    return np.concatenate([root[:, :6], joints[:, 6:]], 1)
+    v = retarget.finite_difference_qvel(qpos, 1.0 / fps)
+    return gaussian_filter1d(v, sigma_frames, axis=0, mode="nearest") if qpos.shape[0] > 2 else v
 
 
 def calibrate_body(shape: body_mod.BodyShape, qpos_cam: np.ndarray, lm3: np.ndarray, w: np.ndarray,
