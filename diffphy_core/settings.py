@@ -127,7 +127,9 @@ class Settings:
 #:   0.010 rad on clean CMU 02_01), and the body's joints 2x; with the pass 0.014 and 1.2x. One run
 #:   each, clean, CMU walk / Bandai walk / Bandai run: MPJPE-G 23.2 / 53.9 / 34.8 -> 18.4 / 38.9 /
 #:   28.3 mm, TV 0.341 / 0.349 / 0.391 -> 0.280 / 0.328 / 0.447, foot skate 0.0 / 4.2 / 2.4 -> 0.0 /
-#:   5.0 / 3.7 %. Two passes on CMU: 19.8 mm, TV 0.288.
+#:   5.0 / 3.7 %. Two passes on CMU: 19.8 mm, TV 0.288. Noisy CMU seeds 0 / 1 / 2: MPJPE-G 41.4 /
+#:   43.9 / 53.1 -> 40.5 / 47.4 / 56.0 mm, TV 0.696 / 0.616 / 0.706 -> 0.642 / 0.609 / 0.694, foot
+#:   skate 5.5 / 3.6 / 1.8 -> 5.5 / 7.3 / 5.5 %.
 PRESETS: dict[str, Settings] = {
     "paper": Settings(),
     "fast": Settings(window_steps=101, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0,
