@@ -16,10 +16,8 @@ POSITIVE = {"window_steps": "window-steps", "basin_steps": "basin-steps", "itera
             "sim_dt_s": "sim-dt", "kp": "kp", "kd": "kd", "solver_iterations": "solver-iterations"}
 #: the optimiser's batching (>= 0; 0 = auto)
 BATCHING = {"basin_candidates": "basin-candidates", "line_search_trials": "line-search-trials"}
-#: the fall guard (>= 0; 0 = off)
-GUARD = {"guard_root_m": "guard-root-m", "guard_rounds": "guard-rounds"}
-#: the PD targets' low-pass (>= 0; 0 = off)
-LOWPASS = {"target_lowpass": "target-lowpass"}
+#: the fall guard and the PD targets' low-pass (>= 0; 0 = off)
+OFF_AT_ZERO = {"guard_root_m": "guard-root-m", "guard_rounds": "guard-rounds", "target_lowpass": "target-lowpass"}
 #: loss weights (>= 0)
 WEIGHTS = {"w_root": "w-root", "w_joint": "w-joint", "w_image": "w-image", "w_limit": "w-limit",
            "w_slide": "w-slide", "w_smooth": "w-smooth", "w_jerk": "w-jerk",
@@ -100,7 +98,7 @@ def settings_from(args: argparse.Namespace) -> Settings:
             raise InputError("<command line>", f"--{WEIGHTS[name]} must be 0 or more, found {v}.",
                              "pass a non-negative weight.", name)
     given.update({k: v for k, v in weights.items() if v is not None})
-    for flags, zero in ((BATCHING, "auto"), (GUARD, "off"), (LOWPASS, "off")):
+    for flags, zero in ((BATCHING, "auto"), (OFF_AT_ZERO, "off")):
         for name, flag in flags.items():
             v = getattr(args, name, None)
             if v is not None and v < 0:
