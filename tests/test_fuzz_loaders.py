@@ -158,3 +158,12 @@ def test_fuzz_truncated_mp4(tmp_path, cut):
         return
     for f in video.iter_frames(q):
         assert f.shape == (info.height, info.width, 3)
+
+
+def test_openpose_keypoints_that_are_not_a_list_are_named(tmp_path):
+    # the fuzzer's find: 'pose_keypoints_2d': null crashed with a TypeError
+    p = tmp_path / "k.json"
+    p.write_text(json.dumps({"people": [{"pose_keypoints_2d": None}]}))
+    with pytest.raises(InputError, match="pose_keypoints_2d.*NoneType, not a list") as e:
+        openpose.load_openpose(p, 30, 640, 480)
+    assert e.value.field == "pose_keypoints_2d"

@@ -139,6 +139,9 @@ def read_openpose_folder(folder: Path | str) -> np.ndarray:
         for p in d["people"]:
             if not isinstance(p, dict) or "pose_keypoints_2d" not in p:
                 raise InputError(f, "a person has no 'pose_keypoints_2d'.", "write BODY_25 pose keypoints.", "pose_keypoints_2d")
+            if not isinstance(p["pose_keypoints_2d"], list):
+                raise InputError(f, f"a person's 'pose_keypoints_2d' is {type(p['pose_keypoints_2d']).__name__}, not a list.",
+                                 "store it as a flat list of [x, y, confidence] numbers (BODY_25).", "pose_keypoints_2d")
             if len(p["pose_keypoints_2d"]) == 0:
                 continue
             cands.append(_triplets(p["pose_keypoints_2d"], 25, f, "pose_keypoints_2d"))
