@@ -51,7 +51,7 @@ ADVANCED_FIELDS = {
     "w_landmark": ("Landmark weight w_p (1/m²)", 1.0, 0.0,
                    "weight of L_p: mean squared world distance (m²) of the simulated to the kinematic landmarks; 0 = off"),
     "target_lowpass": ("PD-target low-pass (passes)", 1, 0,
-                       "passes of a [1, 2, 1] / 4 filter over frames on the PD-target offsets, so the targets "
+                       "passes of a [1, 2, 1] / 4 filter over frames on the PD targets (kinematic rotation + offset), so they "
                        "cannot jerk from one frame to the next (default 1); 0 = off (free per-frame targets, the paper)"),
     "guard_root_m": ("Fall guard distance (m)", 0.01, 0.0,
                      "a window whose simulated root leaves the kinematic root by more than this is searched again; 0 = off"),

@@ -86,7 +86,9 @@ class WindowKernel:
             q0 = q0.at[2].add(args.free_init * jax.nn.relu(-INIT_CONTACT_M - low0))
             v0 = base_v0 + dv
             k_pos, k_rot, k_joints = skeleton.split_qpos(kin_q)  # (F+1, 3), (F+1, 4), (F+1, 16, 4)
-            knots = quat.log(k_joints) + sim.lowpass_knots(xk, settings.target_lowpass)
+            # the whole target is filtered, not only the searched offset: on noisy input the kinematic
+            # rotations jerk too, and a filtered offset left that jerk in the targets (docs/method.md)
+            knots = sim.lowpass_knots(quat.log(k_joints) + xk, settings.target_lowpass)
             u = sim.interpolate_knots(knots, n)
             qp, qv = self.rollout.rollout(q0, v0, u, consts.mx)
             qf = jnp.concatenate([q0[None], qp[n - 1:: n]], 0)
@@ -173,7 +175,7 @@ def window_kernel(model: mujoco.MjModel, options: SimOptions, setup: Setup, sett
                   plan: WindowPlan) -> tuple[WindowKernel, ModelConstants]:
     """(kernel, consts): a compiled WindowKernel that fits this model (made if none does) and the
     model's and setup's constants for it."""
-    key = (options, settings.weights(), settings.target_lowpass, plan.frames, plan.steps_per_frame)
+    key = (options, settings.loss_shape(), plan.frames, plan.steps_per_frame)
     for k_key, kernel in _KERNELS:
         if k_key == key:
             consts = kernel.model_constants(model, setup)
@@ -257,12 +259,8 @@ def cached_objective(setup: Setup, settings: Settings, plan: WindowPlan) -> Wind
     """A compiled WindowObjective for this body, scene, camera and settings, reused within the
     process (the studio's second run, the next clip of a batch with the same body); the persistent
     JAX cache serves repeats across processes."""
-    compile_fields = (settings.kp, settings.kd, settings.w_root, settings.w_joint, settings.w_image,
-                      settings.w_limit, settings.w_slide, settings.w_smooth, settings.w_jerk, settings.w_root_vel, settings.w_landmark,
-                      settings.solver_iterations, settings.contact, settings.dtype, settings.target_lowpass,
-                      settings.max_contacts)
     key = (setup.body.to_json(), setup.scene.to_json(), tuple(np.asarray(setup.intrinsics).tolist()),
-           compile_fields, plan.frames, plan.steps_per_frame, plan.dt_s)
+           sim_options(settings, plan), settings.loss_shape(), plan.frames, plan.steps_per_frame)
     if key not in _OBJECTIVES:
         while len(_OBJECTIVES) >= 4:
             _OBJECTIVES.pop(next(iter(_OBJECTIVES)))

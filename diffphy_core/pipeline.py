@@ -66,13 +66,32 @@ def clean_kinematics(qpos: np.ndarray, jump_rad: float = 0.3) -> tuple[np.ndarra
     return q, bad
 
 
+#: span (s) of the least-squares line whose slope is the root's linear velocity at each frame
+ROOT_VELOCITY_SPAN_S = 0.2
+
+
 def smoothed_qvel(qpos: np.ndarray, fps: float, sigma_frames: float = 1.5) -> np.ndarray:
-    """Finite-difference velocities (T, 54), low-passed over time: the initial state's velocity
-    should not inherit the estimator's per-frame jitter (12 mm at 30 fps is 0.4 m/s of noise)."""
+    """Velocities (T, 54): the initial state's velocity should not inherit the estimator's
+    per-frame jitter (12 mm at 30 fps is 0.4 m/s of noise). Rotations: finite differences,
+    low-passed over frames. Root position (m/s): the slope of a least-squares line through the
+    root over ROOT_VELOCITY_SPAN_S around the frame, one-sided at the clip's ends. A video clip's
+    first frames can jump (Pose2Sim cam02: 8 cm in two frames at 60 fps, then 1 cm a frame), and
+    a one-frame difference there started the body at 2.9 m/s instead of 0.7. Only the root's
+    position gets the line: fits of rotations over a span undo the cancellation of the pelvis's
+    and the hips' frame-to-frame turns in a retargeted track (docs/method.md, Initial state)."""
     from scipy.ndimage import gaussian_filter1d
+    from scipy.signal import savgol_filter
 
     v = retarget.finite_difference_qvel(qpos, 1.0 / fps)
-    return gaussian_filter1d(v, sigma_frames, axis=0, mode="nearest") if qpos.shape[0] > 2 else v
+    if qpos.shape[0] <= 2:
+        return v
+    v = gaussian_filter1d(v, sigma_frames, axis=0, mode="nearest")
+    span = min(int(round(ROOT_VELOCITY_SPAN_S * fps)) | 1, qpos.shape[0] - (1 - qpos.shape[0] % 2))
+    if span >= 3:
+        # a degree-1 Savitzky-Golay derivative is the local line's slope; "interp" fits the end
+        # frames with the line through the first / last `span` frames
+        v[:, :3] = savgol_filter(qpos[:, :3], span, 1, deriv=1, delta=1.0 / fps, axis=0, mode="interp")
+    return v
 
 
 def calibrate_body(shape: body_mod.BodyShape, qpos_cam: np.ndarray, lm3: np.ndarray, w: np.ndarray,

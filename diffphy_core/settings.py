@@ -33,8 +33,9 @@ class Settings:
     w_jerk: float = 0.0  # jerk of the simulated landmarks (losses.jerk_loss; ours)
     w_root_vel: float = 0.0  # root velocity against the kinematic root's (losses.root_velocity_loss; ours)
     w_landmark: float = 0.0  # world landmark positions against the kinematic ones (losses.landmark_loss; ours)
-    # passes of the binomial low-pass [1, 2, 1] / 4 over frames that the PD-target offsets go
-    # through before they drive the body (sim.lowpass_knots; 0 = off, the paper's free knots)
+    # passes of the binomial low-pass [1, 2, 1] / 4 over frames that the PD targets (kinematic
+    # rotation + searched offset) go through before they drive the body (sim.lowpass_knots; 0 =
+    # off, the paper's free knots)
     target_lowpass: int = 0
     seed: int = 0
     basin_stepsize_rad: float = 0.05  # std of the basin-hopping perturbation of the PD targets
@@ -81,6 +82,11 @@ class Settings:
     def weights(self) -> LossWeights:
         return LossWeights(self.w_root, self.w_joint, self.w_image, self.w_limit, self.w_slide, self.w_smooth, self.w_jerk,
                            self.w_root_vel, self.w_landmark)
+
+    def loss_shape(self) -> tuple:
+        """What of these settings is compiled into a window's loss, besides the simulation options
+        (kernel.sim_options): two settings that agree here and there share one compiled kernel."""
+        return self.weights(), self.target_lowpass
 
 
 #: named settings. "paper": the paper's constants (1 ms steps, 960-step windows, 5 basins x 50
@@ -129,7 +135,12 @@ class Settings:
 #:   28.3 mm, TV 0.341 / 0.349 / 0.391 -> 0.280 / 0.328 / 0.447, foot skate 0.0 / 4.2 / 2.4 -> 0.0 /
 #:   5.0 / 3.7 %. Two passes on CMU: 19.8 mm, TV 0.288. Noisy CMU seeds 0 / 1 / 2: MPJPE-G 41.4 /
 #:   43.9 / 53.1 -> 40.5 / 47.4 / 56.0 mm, TV 0.696 / 0.616 / 0.706 -> 0.642 / 0.609 / 0.694, foot
-#:   skate 5.5 / 3.6 / 1.8 -> 5.5 / 7.3 / 5.5 %.
+#:   skate 5.5 / 3.6 / 1.8 -> 5.5 / 7.3 / 5.5 %. Then the whole target (kinematic rotation +
+#:   offset) rather than the offset alone: the offsets that cancel a noisy track's per-frame jitter
+#:   had been filtered away while the jitter stayed. Noisy seeds 3 / 4: 58.0 / 67.9 -> 47.5 / 49.7
+#:   mm; with the start velocity's root line (pipeline.smoothed_qvel) too, noisy seeds 0 / 1 / 2:
+#:   36.9 / 32.4 / 53.2 mm, foot skate 0.0 / 0.0 / 0.0 %; Pose2Sim cam01-04 136.2 / 324.3 / 214.5 /
+#:   188.2 -> 189.4 / 279.3 / 316.2 / 203.7 mm (README, Accuracy).
 PRESETS: dict[str, Settings] = {
     "paper": Settings(),
     "fast": Settings(window_steps=101, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0,

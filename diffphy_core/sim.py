@@ -135,7 +135,8 @@ def lowpass_knots(knots: np.ndarray | jax.Array, passes: int) -> np.ndarray | ja
     """knots (K+1, ...) filtered `passes` times over the knot axis by the binomial kernel
     [1, 2, 1] / 4, the end knots repeated (numpy or JAX). The kernel passes a constant and a ramp
     unchanged inside the window and removes a frame-to-frame alternation entirely: the PD targets
-    the search sets per frame cannot jerk from one frame to the next (docs/method.md, Optimisation)."""
+    (kinematic rotation + searched offset) cannot jerk from one frame to the next (docs/method.md,
+    Optimisation)."""
     xp = quat._xp(knots)
     for _ in range(passes):
         padded = xp.concatenate([knots[:1], knots, knots[-1:]], 0)

@@ -34,8 +34,10 @@ def shared_data_or_skip() -> Path:
 
 #: tiny optimisation settings that still exercise windows, basins and stitching, with the default
 #: preset's foot-slide term (test_pipeline holds the physics to skate no more than its input: with
-#: the paper's loss alone a 3-step search left a toe dragging 27 mm at the demo's last frame)
-TINY = dict(window_steps=42, lookahead_s=2 / 30, basin_steps=2, iterations=3, sim_dt_s=0.005, w_slide=1000.0)
+#: the paper's loss alone a 3-step search left a toe dragging 27 mm at the demo's last frame) and
+#: its low-pass of the PD targets
+TINY = dict(window_steps=42, lookahead_s=2 / 30, basin_steps=2, iterations=3, sim_dt_s=0.005, w_slide=1000.0,
+            target_lowpass=1)
 
 
 @pytest.fixture(scope="session")

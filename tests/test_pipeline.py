@@ -292,3 +292,38 @@ def test_a_new_body_reuses_the_compiled_kernel_and_scores_as_if_compiled_for_it(
     assert abs(f_shared - f_first) > 1e-3 * abs(f_first)  # the body does change the loss
     assert abs(f_shared - f_alone) <= 1e-10 * abs(f_alone)
     np.testing.assert_allclose(g_shared, g_alone, rtol=1e-8, atol=1e-10 * np.abs(g_alone).max())
+
+
+def test_pd_targets_are_the_whole_target_low_passed(demo_setup, tiny_settings, tiny_objective):
+    """With target_lowpass passes, the PD targets that drive the body are the kinematic rotation
+    plus the searched offset, filtered over frames by [1, 2, 1] / 4 (end frames repeated), then
+    linearly interpolated to the steps: checked against scipy's rotation vectors and numpy's
+    convolution, and against the offset-only filter, which differs on the demo's moving joints."""
+    from scipy.spatial.transform import Rotation
+
+    from diffphy_core import skeleton
+
+    assert tiny_settings.target_lowpass == 1
+    obj, plan = tiny_objective, tiny_objective.plan
+    x = np.zeros(obj.n_vars)
+    x[:obj.n_knot] = 0.05 * np.random.default_rng(5).normal(size=obj.n_knot)
+    q0, v0 = demo_setup.kin_qpos_frames[0], demo_setup.kin_qvel_frames[0]
+    _, aux = obj.value(x, optimize._window_args(demo_setup, plan, 0, q0, v0, True))
+    u = np.asarray(aux[3])  # (S, 16, 3) rad
+    wxyz = skeleton.split_qpos(demo_setup.kin_qpos_frames[: plan.frames + 1])[2]
+    kin = Rotation.from_quat(wxyz[..., [1, 2, 3, 0]].reshape(-1, 4)).as_rotvec().reshape(wxyz.shape[:-1] + (3,))
+    offsets = x[:obj.n_knot].reshape(kin.shape)
+
+    def binomial(a):  # one pass over axis 0, ends repeated
+        p = np.concatenate([a[:1], a, a[-1:]])
+        return np.apply_along_axis(lambda c: np.convolve(c, [0.25, 0.5, 0.25], "valid"), 0, p)
+
+    def steps(knots):
+        n = plan.steps_per_frame
+        s = np.arange(u.shape[0])
+        a = (s % n / n)[:, None, None]
+        return knots[s // n] * (1 - a) + knots[s // n + 1] * a
+
+    whole, offset_only = steps(binomial(kin + offsets)), steps(kin + binomial(offsets))
+    np.testing.assert_allclose(u, whole, atol=1e-9)
+    assert np.abs(whole - offset_only).max() > 1e-3

@@ -51,7 +51,7 @@ def add(p: argparse.ArgumentParser) -> None:
         p.add_argument(f"--{flag}", dest=field, type=float,
                        help=f"weight of the {field[2:]} loss (paper {getattr(paper, field):g})")
     p.add_argument("--target-lowpass", dest="target_lowpass", type=int,
-                   help="passes of a [1, 2, 1] / 4 low-pass over frames on the PD-target offsets (0 = off)")
+                   help="passes of a [1, 2, 1] / 4 low-pass over frames on the PD targets (0 = off)")
     p.add_argument("--seed", type=int, help="random seed of basin hopping (default 0)")
     p.add_argument("--mode", choices=("auto", "sequential", "parallel"),
                    help="windows in order (auto, the default: one continuous simulation) or all at once (parallel: batched, soft joins that jump)")
