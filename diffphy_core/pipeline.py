@@ -78,7 +78,7 @@ def smoothed_qvel(qpos: np.ndarray, fps: float, sigma_frames: float = 1.5) -> np
     first frames can jump (Pose2Sim cam02: 8 cm in two frames at 60 fps, then 1 cm a frame), and
     a one-frame difference there started the body at 2.9 m/s instead of 0.7. Only the root's
     position gets the line: fits of rotations over a span undo the cancellation of the pelvis's
-    and the hips' frame-to-frame turns in a retargeted track (docs/method.md, Initial state)."""
+    and the hips' frame-to-frame turns in a retargeted track (docs/method.md, Optimisation)."""
     from scipy.ndimage import gaussian_filter1d
     from scipy.signal import savgol_filter
 
