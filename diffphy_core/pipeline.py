@@ -83,10 +83,11 @@ def smoothed_qvel(qpos: np.ndarray, fps: float, sigma_frames: float = 1.5) -> np
     from scipy.signal import savgol_filter
 
     v = retarget.finite_difference_qvel(qpos, 1.0 / fps)
-    if qpos.shape[0] <= 2:
+    T = qpos.shape[0]
+    if T <= 2:
         return v
     v = gaussian_filter1d(v, sigma_frames, axis=0, mode="nearest")
-    span = min(int(round(ROOT_VELOCITY_SPAN_S * fps)) | 1, qpos.shape[0] - (1 - qpos.shape[0] % 2))
+    span = min(int(round(ROOT_VELOCITY_SPAN_S * fps)) | 1, T if T % 2 else T - 1)  # odd, <= T
     if span >= 3:
         # a degree-1 Savitzky-Golay derivative is the local line's slope; "interp" fits the end
         # frames with the line through the first / last `span` frames
