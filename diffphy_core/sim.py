@@ -34,6 +34,24 @@ logging.getLogger("mujoco").setLevel(logging.ERROR)
 #: (2/3) mu a N: 0.02 m for a ~ 4 cm at mu 0.8
 TORSIONAL_FRICTION_M = 0.02
 
+#: rotor inertia (kg m^2) added to every joint axis, at least: it steadies the light distal links
+#: at millisecond steps (the paper's 1 ms with kp 200)
+ARMATURE_MIN_KG_M2 = 0.01
+#: the PD's stiffness is applied explicitly, once per step; on a joint of rotational inertia I it
+#: is stepped without chatter while kp dt^2 / I stays at or below this. Above it the feet chatter
+#: on the ground: with the fast preset's kp 1000 and 4.8 ms steps (kp dt^2 / 0.01 = 2.3), a body
+#: holding one pose on the floor bounced at 10 Hz, its ground force swinging 0.44-0.82 body weights
+#: (standard deviation) and its root's acceleration 3.6-6.1 m/s^2 RMS at 30 fps; quartering the step
+#: or an armature of 0.05 (ratio 0.45) brought that to 0.00-0.16 body weights and 0.05-1.5 m/s^2
+#: (docs/method.md, Simulation)
+ARMATURE_STEP_RATIO = 0.5
+
+
+def stable_armature(kp: float, dt_s: float) -> float:
+    """Armature (kg m^2) that keeps kp dt^2 / armature <= ARMATURE_STEP_RATIO, and at least
+    ARMATURE_MIN_KG_M2: kp in N m / rad, dt_s the simulation step (s)."""
+    return max(ARMATURE_MIN_KG_M2, float(kp) * float(dt_s) ** 2 / ARMATURE_STEP_RATIO)
+
 
 @dataclasses.dataclass(frozen=True)
 class SimOptions:
@@ -47,7 +65,7 @@ class SimOptions:
     kd: float = 5.0  # N m s / rad
     solver_iterations: int = 10
     ls_iterations: int = 4
-    armature: float = 0.01  # kg m^2, stabilises the light distal links at ms steps
+    armature: float | None = None  # kg m^2 on every joint axis; None: stable_armature(kp, dt_s)
     friction: float = 0.8
     torsional_friction_m: float = TORSIONAL_FRICTION_M
     contact: str = "all"  # which capsules collide with the world: body.CONTACT_SETS
@@ -69,6 +87,11 @@ class SimOptions:
     # unrolled (4 iterations, README "Speed")
     solver_gradient: str = "implicit"
 
+    @property
+    def armature_kg_m2(self) -> float:
+        """The armature the model gets: the one given, else the stable minimum for kp and dt_s."""
+        return stable_armature(self.kp, self.dt_s) if self.armature is None else float(self.armature)
+
 
 def world_contact(friction: float, torsional_friction_m: float = TORSIONAL_FRICTION_M) -> dict:
     """condim and friction of the world's geoms (ground, boxes) that the body's capsules touch:
@@ -80,7 +103,7 @@ def build_spec(body: BodyShape, scene: Scene, options: SimOptions) -> mujoco.MjS
     """MjSpec of body + ground plane (z = 0) + scene boxes, with options applied."""
     import mujoco
 
-    spec = body_spec(body, kd=options.kd, armature=options.armature, friction=scene.friction,
+    spec = body_spec(body, kd=options.kd, armature=options.armature_kg_m2, friction=scene.friction,
                      contact=options.contact)
     spec.option.timestep = options.dt_s
     spec.option.iterations = options.solver_iterations

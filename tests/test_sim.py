@@ -5,7 +5,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from diffphy_core import body, pipeline, quat, sim
+from diffphy_core import body, pipeline, quat, sim, skeleton
 from diffphy_core.scene import Box, Scene
 
 
@@ -232,3 +232,38 @@ def test_bad_speed_options_name_the_field(standing):
         sim.MjxRollout(model, sim.SimOptions(solver_loop="while"))
     with pytest.raises(ValueError, match="SimOptions.solver_gradient"):
         sim.MjxRollout(model, sim.SimOptions(solver_gradient="adjoint"))
+
+
+def test_bent_knee_stance_at_the_fast_step_holds_body_weight_without_chatter():
+    """Both feet down, knees bent, PD targets held, the fast preset's gains and step (kp 1000,
+    1/210 s): the ground force must stay at body weight (m g, the independent reference). With the
+    explicit PD stiffness too large for the links' inertia (armature 0.01: kp dt^2 / I = 2.3) the
+    feet chattered, the force swinging 0.3 body weights and dropping to zero (feet off the floor)."""
+    b = body.make_body(1.75, 70.0)
+    opts = sim.SimOptions(dt_s=1.0 / 210, kp=1000.0, kd=20.0)
+    assert opts.armature_kg_m2 * sim.ARMATURE_STEP_RATIO >= opts.kp * opts.dt_s**2 - 1e-12
+    model = sim.build_model(b, Scene(), opts)
+    rv = np.zeros((16, 3))
+    for side in "lr":  # a squat in the sagittal plane: hip and ankle flexed, knee bent back
+        rv[[skeleton.JOINTS.index(f"{side}_{j}") for j in ("hip", "knee", "ankle")], 1] = (0.4, -0.8, 0.4)
+    q = np.zeros(71)
+    q[3] = 1.0
+    q[7:] = quat.exp(rv).reshape(-1)
+    q[2] = -pipeline.lowest_surface_z(b, q[None])[0] - 0.001
+    S = int(round(1.5 / opts.dt_s))
+    u = np.repeat(rv[None], S, 0)
+    d = mujoco.MjData(model)
+    d.qpos[:] = q
+    qs, vs = [], []
+    for s in range(S):
+        qs.append(d.qpos.copy())
+        vs.append(d.qvel.copy())
+        d.qfrc_applied[:] = 0
+        d.qfrc_applied[6:] = sim.pd_torque(d.qpos[7:].reshape(16, 4).copy(), u[s], opts.kp)
+        mujoco.mj_step(model, d)
+    _, F, _ = sim.kinetics(model, Scene(), np.array(qs), np.array(vs), u, opts)
+    fz = F[S // 3:, :, 2].sum(1) / (b.mass_kg * 9.81)  # after the first 0.5 s
+    assert abs(fz.mean() - 1.0) < 0.02
+    assert fz.std() < 0.05
+    assert fz.min() > 0.8  # the feet never leave the floor
+
