@@ -38,13 +38,14 @@ TORSIONAL_FRICTION_M = 0.02
 #: at millisecond steps (the paper's 1 ms with kp 200)
 ARMATURE_MIN_KG_M2 = 0.01
 #: the PD's stiffness is applied explicitly, once per step; on a joint of rotational inertia I it
-#: is stepped without chatter while kp dt^2 / I stays at or below this. Above it the feet chatter
+#: is stepped without chatter while kp dt^2 / I stays near 0.5 or below. Above it the feet chatter
 #: on the ground: with the fast preset's kp 1000 and 4.8 ms steps (kp dt^2 / 0.01 = 2.3), a body
 #: holding one pose on the floor bounced at 10 Hz, its ground force swinging 0.44-0.82 body weights
 #: (standard deviation) and its root's acceleration 3.6-6.1 m/s^2 RMS at 30 fps; quartering the step
-#: or an armature of 0.05 (ratio 0.45) brought that to 0.00-0.16 body weights and 0.05-1.5 m/s^2
-#: (docs/method.md, Simulation)
-ARMATURE_STEP_RATIO = 0.5
+#: or an armature of 0.05 (ratio 0.45) brought that to 0.00-0.16 body weights and 0.05-1.5 m/s^2.
+#: 0.25 leaves a factor of 2 of margin; against 0.5, one run each on clean Bandai walk / run: TV
+#: 0.147 / 0.302 -> 0.136 / 0.292 m, foot skate 0.8 / 0.0 -> 0.0 / 0.0 % (docs/method.md, Body)
+ARMATURE_STEP_RATIO = 0.25
 
 
 def stable_armature(kp: float, dt_s: float) -> float:
