@@ -141,6 +141,11 @@ class Settings:
 #:   mm; with the start velocity's root line (pipeline.smoothed_qvel) too, noisy seeds 0 / 1 / 2:
 #:   36.9 / 32.4 / 53.2 mm, foot skate 0.0 / 0.0 / 0.0 %; Pose2Sim cam01-04 136.2 / 324.3 / 214.5 /
 #:   188.2 -> 189.4 / 279.3 / 316.2 / 203.7 mm (README, Accuracy).
+#: - not a setting, but it moved every row: each joint's armature now follows kp and the step
+#:   (sim.stable_armature; 0.091 kg m^2 here, 0.01 before, when the feet chattered on the floor).
+#:   One run each, clean CMU walk / Bandai walk / Bandai run: MPJPE-G 25.4 / 26.7 / 20.9 -> 16.2 /
+#:   12.1 / 16.0 mm, TV 0.234 / 0.340 / 0.396 -> 0.175 / 0.147 / 0.302 (at kp dt^2 / armature 0.5,
+#:   the first try; 0.25 kept, docs/method.md); Pose2Sim cam01 189.4 -> 134.9 mm.
 PRESETS: dict[str, Settings] = {
     "paper": Settings(),
     "fast": Settings(window_steps=101, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0,
