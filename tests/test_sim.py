@@ -21,6 +21,21 @@ def _c_rollout(model, qpos0, qvel0, targets, kp):
     return np.array(out)
 
 
+def _c_states(model, qpos0, targets, kp):
+    """MuJoCo C from qpos0 at rest under PD targets (S, 16, 3): the states (qpos (S, nq), qvel
+    (S, nv)) *before* each step, as sim.kinetics takes them."""
+    d = mujoco.MjData(model)
+    d.qpos[:] = qpos0
+    qs, vs = [], []
+    for u in targets:
+        qs.append(d.qpos.copy())
+        vs.append(d.qvel.copy())
+        d.qfrc_applied[:] = 0
+        d.qfrc_applied[6:] = sim.pd_torque(d.qpos[7:].reshape(16, 4).copy(), u, kp)
+        mujoco.mj_step(model, d)
+    return np.array(qs), np.array(vs)
+
+
 @pytest.fixture(scope="module")
 def standing():
     b = body.make_body(1.75, 70.0)
@@ -115,16 +130,8 @@ def test_quiet_standing_ground_reaction_equals_body_weight(standing):
     b, scene, opts, model, q0 = standing
     S = 500
     u = np.zeros((S, 16, 3))
-    d = mujoco.MjData(model)
-    d.qpos[:] = q0
-    qs, vs = [], []
-    for s in range(S):
-        qs.append(d.qpos.copy())
-        vs.append(d.qvel.copy())
-        d.qfrc_applied[:] = 0
-        d.qfrc_applied[6:] = sim.pd_torque(d.qpos[7:].reshape(16, 4).copy(), u[s], opts.kp)
-        mujoco.mj_step(model, d)
-    tau, F, cop = sim.kinetics(model, scene, np.array(qs), np.array(vs), u, opts)
+    qs, vs = _c_states(model, q0, u, opts.kp)
+    tau, F, cop = sim.kinetics(model, scene, qs, vs, u, opts)
     weight = 70.0 * 9.81
     fz = F[250:, 0, 2] + F[250:, 1, 2]  # both feet, after the first 0.5 s
     assert abs(fz.mean() / weight - 1) < 0.05
@@ -252,18 +259,9 @@ def test_bent_knee_stance_at_the_fast_step_holds_body_weight_without_chatter():
     q[2] = -pipeline.lowest_surface_z(b, q[None])[0] - 0.001
     S = int(round(1.5 / opts.dt_s))
     u = np.repeat(rv[None], S, 0)
-    d = mujoco.MjData(model)
-    d.qpos[:] = q
-    qs, vs = [], []
-    for s in range(S):
-        qs.append(d.qpos.copy())
-        vs.append(d.qvel.copy())
-        d.qfrc_applied[:] = 0
-        d.qfrc_applied[6:] = sim.pd_torque(d.qpos[7:].reshape(16, 4).copy(), u[s], opts.kp)
-        mujoco.mj_step(model, d)
-    _, F, _ = sim.kinetics(model, Scene(), np.array(qs), np.array(vs), u, opts)
+    qs, vs = _c_states(model, q, u, opts.kp)
+    _, F, _ = sim.kinetics(model, Scene(), qs, vs, u, opts)
     fz = F[S // 3:, :, 2].sum(1) / (b.mass_kg * 9.81)  # after the first 0.5 s
     assert abs(fz.mean() - 1.0) < 0.02
     assert fz.std() < 0.05
     assert fz.min() > 0.8  # the feet never leave the floor
-
