@@ -34,7 +34,7 @@ def build_tracks(session: Session) -> Tracks:
     shape = body_for(session, est)
     user_ground = session.edits.world_from_camera is not None
     setup = pipeline.prepare(est, scene=session.scene() if user_ground else None, body=shape,
-                             placement=placement_of(session))
+                             placement=placement_of(session), video=session.video_path)
     estimated = np.asarray(setup.scene.world_from_camera, np.float64)
     ref = session.load_reference()
     tr = Tracks(est=est, body=setup.body, world_from_camera=estimated, estimated_world_from_camera=estimated,

@@ -158,7 +158,9 @@ def build(server: viser.ViserServer, n_frames: int, fps: float, image: np.ndarra
     tabs = g.add_tab_group()
     with tabs.add_tab("Edit", viser.Icon.PENCIL):
         with g.add_folder("Ground"):
-            h["ground_estimate"] = g.add_button("Estimate ground")
+            h["ground_estimate"] = g.add_button(
+                "Estimate ground", hint="the tilt from the video's vertical lines (door and window frames, walls) "
+                                        "where it shows some, else from the feet's still contacts; the height from the feet")
             h["ground_gizmo"] = g.add_checkbox("Show camera gizmo", initial_value=False)
             h["ground_pos"] = g.add_vector3("Camera position (m)", initial_value=(0.0, 0.0, 0.0), step=0.01)
             h["ground_rot_deg"] = g.add_vector3("Camera rotation xyz (deg)", initial_value=(0.0, 0.0, 0.0), step=0.5)

@@ -306,10 +306,11 @@ class Studio:
 
         self.notify(ev.client, "Ground", "estimating the ground plane from the kinematic track…")
         setup = pipeline.prepare(self.session.load_estimates(), scene=None, body=self.tracks.body,
-                                 placement=core.placement_of(self.session))
+                                 placement=core.placement_of(self.session), video=self.session.video_path)
         with self.ui.lock:
             self.tracks = dataclasses.replace(self.tracks, estimated_world_from_camera=np.asarray(setup.scene.world_from_camera))
         self.session.set_ground(setup.scene.world_from_camera)
+        self.notify(ev.client, "Ground", f"ground estimated: {pipeline.ground_line(setup)}")
 
     def _box_under_feet(self, ev) -> None:
         tr = self.tracks

@@ -161,13 +161,14 @@ def _sha256(path: Path | None) -> str | None:
 
 
 def fingerprint(clip: Clip, settings: Settings, n_video_frames: int | None) -> str:
-    """What a clip's files depend on: the estimates' and reference's bytes, the video's frame count
-    (all that reconstruct reads of it), the settings and the package version. Cheap: no prepare."""
+    """What a clip's files depend on: the estimates', reference's and video's bytes (the video's
+    vertical lines set the ground), its frame count, the settings and the package version. Cheap:
+    no prepare."""
     from . import __version__
 
     doc = {"format": FORMAT, "version": __version__, "settings": dataclasses.asdict(settings),
            "estimates": _sha256(clip.estimates), "reference": _sha256(clip.reference),
-           "video_frames": n_video_frames}
+           "video": _sha256(clip.video), "video_frames": n_video_frames}
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
 
 
@@ -308,7 +309,7 @@ _TURN_TAKEN = False
 
 def run_clip(job: dict) -> dict:
     """Reconstruct one loaded clip as `diffphy reconstruct` does; returns {"result", "report", "row"}.
-    job: name, est, ref, estimates (path, for messages), settings, cache_dir, compile_turn."""
+    job: name, est, ref, estimates (path, for messages), settings, cache_dir, compile_turn, video (path or None)."""
     global _TURN_TAKEN
     _configure_worker(job.get("cache_dir"))
     from . import blas_threads, jax_setup, metrics, pipeline, plausibility
@@ -318,7 +319,7 @@ def run_clip(job: dict) -> dict:
     est, ref, settings, label = job["est"], job.get("ref"), job["settings"], job["estimates"]
     t0 = time.time()
     warnings = [str(w) for w in plausibility.check_estimates(est, label)]
-    setup = pipeline.prepare(est, placement=settings.placement)
+    setup = pipeline.prepare(est, placement=settings.placement, video=job.get("video"))
     warnings += [str(w) for w in plausibility.check_ground(setup, est, label)]
     prepare_s = time.time() - t0
     shared = jax_setup.PERSISTENT_CACHE and not os.environ.get("DIFFPHY_NO_JAX_CACHE")
@@ -632,6 +633,7 @@ def run_batch(source: Path | str, out_dir: Path | str, settings: Settings, worke
                     bar(counts, len(pending))
                     continue
                 job = {"name": c.name, "est": est, "ref": ref, "estimates": str(c.estimates), "settings": settings,
+                       "video": c.video and str(c.video),
                        "cache_dir": str(jax_setup.cache_dir()), "compile_turn": use_ray and compile_turn}
                 pending[backend.submit(job)] = (c, fp, base)
             bar(counts, len(pending))

@@ -25,6 +25,10 @@ class Setup:
     keypoints_2d: np.ndarray  # (T, 22, 2) px, NaN where undetected
     confidence: np.ndarray  # (T, 22) in [0, 1]
     bad_frames: np.ndarray  # (T,) bool: excluded from L_i and L_j
+    #: where the ground's tilt came from: "given" (the caller's scene), "video" (the vertical lines
+    #: of the video, image_vertical) or "feet" (the body's still contacts, ground.estimate_ground)
+    ground_from: str = "given"
+    ground_note: str = ""  # e.g. how many line segments made the video's vertical
 
     @property
     def n_frames(self) -> int:

@@ -597,6 +597,26 @@ def estimate_ground(shape: body.BodyShape, qpos_cam: np.ndarray, k: int = 20, cl
     return world_from_plane(n, fit_offset(n, centres, radii, k, clip_m), q[0, :3])
 
 
+def ground_with_normal(shape: body.BodyShape, qpos_cam: np.ndarray, normal_cam: np.ndarray, k: int = 20,
+                       clip_m: float = 0.20) -> np.ndarray:
+    """world_from_camera (4, 4) of the ground perpendicular to a known up direction normal_cam
+    (3,) in the camera frame (the video's vertical, `image_vertical`): eq. 1 (`fit_offset`) places
+    its height under the body, origin under the first frame's pelvis as in `estimate_ground`."""
+    q = _check_qpos(qpos_cam, "qpos_cam")
+    n = np.asarray(normal_cam, np.float64)
+    if n.shape != (3,) or not np.isfinite(n).all() or np.linalg.norm(n) < 1e-9:
+        raise InputError(None, f"normal_cam must be a non-zero 3-vector, found {normal_cam}.",
+                         "pass the camera-frame up direction.", "normal_cam")
+    n = n / np.linalg.norm(n)
+    centres, radii = surface_points(shape, q)
+    return world_from_plane(n, fit_offset(n, centres, radii, k, clip_m), q[0, :3])
+
+
+def up_in_camera(world_from_camera: np.ndarray) -> np.ndarray:
+    """(3,) the world's up (z) in the camera frame of a world_from_camera (4, 4)."""
+    return np.asarray(world_from_camera, np.float64)[2, :3].copy()
+
+
 def transform_qpos(qpos: np.ndarray, transform_4x4: np.ndarray) -> np.ndarray:
     """Poses (T, 71) moved rigidly by a 4x4 transform: the root's position and orientation change,
     the joints (relative rotations) do not."""

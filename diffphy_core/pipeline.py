@@ -113,14 +113,18 @@ def calibrate_body(shape: body_mod.BodyShape, qpos_cam: np.ndarray, lm3: np.ndar
 
 def prepare(est: KinematicEstimates, scene: Scene | None = None, body: body_mod.BodyShape | None = None,
             bad_frames: np.ndarray | None = None, calibrate: bool = True,
-            temporal_filter: str = "savgol", placement: str = "keypoints") -> Setup:
+            temporal_filter: str = "savgol", placement: str = "keypoints",
+            video: Path | str | None = None) -> Setup:
     """Personalise the body, retarget the 3D estimate, estimate the ground (unless a scene is given)
     and express the kinematic track in the world frame. calibrate: fit the body's landmarks, hip and
     shoulder placement to the clip (`calibrate_body`); setup.body is then that fitted body.
     temporal_filter: how the estimates' 3D joints and 2D keypoints are smoothed over time first
     (filtering.filter_estimates: "savgol", "one_euro", or "none" for input that is already smooth).
     placement: "keypoints" moves the 3D joints to where the 2D keypoints put them (placement.py),
-    before the filter; "estimator" keeps the estimator's translation (Settings.placement)."""
+    before the filter; "estimator" keeps the estimator's translation (Settings.placement).
+    video: the clip's video (a fixed camera, the estimates' intrinsics); where its straight lines
+    show the scene's vertical (image_vertical), the estimated ground is perpendicular to it and
+    eq. 1 places its height; without one, or without such lines, the feet decide its tilt."""
     from . import filtering, ground, plausibility
     from .placement import placed
 
@@ -140,8 +144,17 @@ def prepare(est: KinematicEstimates, scene: Scene | None = None, body: body_mod.
         qpos_cam[better] = alt[better]
     if calibrate:
         shape, qpos_cam = calibrate_body(shape, qpos_cam, lm3, w, est.convention)
+    ground_from, ground_note = "given", ""
     if scene is None:
         wfc = ground.estimate_ground(shape, qpos_cam, fps=est.fps)
+        ground_from = "feet"
+        if video is not None:
+            from . import image_vertical
+
+            vertical = image_vertical.vertical_from_video(video, est.intrinsics, ground.up_in_camera(wfc))
+            if vertical is not None:
+                wfc = ground.ground_with_normal(shape, qpos_cam, vertical.up_cam)
+                ground_from, ground_note = "video", vertical.describe()
         scene = Scene(world_from_camera=sole_height_corrected(shape, qpos_cam, wfc))
     qpos = ground.qpos_to_world(qpos_cam, scene.world_from_camera)
     qpos, outliers = clean_kinematics(qpos)
@@ -156,7 +169,16 @@ def prepare(est: KinematicEstimates, scene: Scene | None = None, body: body_mod.
     return Setup(fps=est.fps, body=shape, scene=scene, intrinsics=np.asarray(est.intrinsics, np.float64),
                  image_size=tuple(est.image_size), kin_qpos_frames=qpos, kin_qvel_frames=qvel,
                  kin_landmarks_world=lm_w, keypoints_2d=lm2, confidence=np.where(bad[:, None], 0.0, conf),
-                 bad_frames=bad)
+                 bad_frames=bad, ground_from=ground_from, ground_note=ground_note)
+
+
+def ground_line(setup: Setup) -> str:
+    """Where a prepared clip's ground tilt came from, in words (the CLI and the studio say it)."""
+    if setup.ground_from == "video":
+        return f"tilt from the video's vertical lines ({setup.ground_note}), height from the feet"
+    if setup.ground_from == "feet":
+        return "tilt and height from the feet's still contacts (no video, or no vertical lines found in it)"
+    return "given"
 
 
 #: percentile over frames of the lowest foot point that `sole_height_corrected` puts on the floor:
@@ -224,7 +246,7 @@ def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_
                 cancel: Callable[[], bool] | None = None, setup: Setup | None = None,
                 bad_frames: np.ndarray | None = None, objective: WindowObjective | None = None,
                 checkpoint_path: Path | str | None = None,
-                resume: bool | str = False) -> ReconstructionResult:
+                resume: bool | str = False, video: Path | str | None = None) -> ReconstructionResult:
     """Physics-based reconstruction of a clip (settings: the default preset unless given). Cancel
     keeps the best motion so far.
 
@@ -241,7 +263,7 @@ def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_
         from .optimize import settings_with
 
         settings = settings_with()  # the default preset, as the CLI and the studio use
-    setup = setup or prepare(est, scene, body, bad_frames, placement=settings.placement)
+    setup = setup or prepare(est, scene, body, bad_frames, placement=settings.placement, video=video)
     run_setup = _settle_initial_height(setup)
     # "auto" is sequential on every backend: only the sequential windows make one continuous
     # simulation; parallel mode (all windows batched, joined at a penalty) is explicit

@@ -23,7 +23,10 @@ def test_reconstruct_writes_result_and_metrics(demo_dir, tmp_path, tiny_objectiv
     res = ReconstructionResult.load(out / "result.npz")
     assert res.qpos_frames.shape == (16, 71)
     assert res.settings["window_frames"] == 6 and res.settings["basin_steps"] == 1
-    assert "wrote" in capsys.readouterr().out
+    printed = capsys.readouterr()
+    assert "wrote" in printed.out
+    # the demo's rendered video has no vertical lines: the feet set the ground, and both say so
+    assert rep["ground_from"] == "feet" and "ground: tilt and height from the feet" in printed.err
 
 
 def test_reconstruct_bad_file_is_one_line_error(tmp_path, capsys):

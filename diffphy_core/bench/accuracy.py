@@ -91,11 +91,13 @@ def machine_string() -> str:
 
 def reconstruct_and_score(est: KinematicEstimates, settings: Settings, estimates_2d: KinematicEstimates | None,
                           reference: KinematicEstimates | None, quiet: bool = False, kinematics_only: bool = False,
-                          result_path: Path | str | None = None) -> tuple[dict, Scene, float]:
+                          result_path: Path | str | None = None, video: Path | str | None = None,
+                          ) -> tuple[dict, Scene, float]:
     """Run the lead's pipeline on est and score it: (report, scene, seconds).
 
     kinematics_only stops after pipeline.prepare (body, ground, retargeting: no physics), for quick
     checks of the ground and the kinematic input; the report's "physics" is then None.
+    video: the clip's video, whose vertical lines set the ground's tilt (pipeline.prepare).
     """
     pipeline = _require("diffphy_core.pipeline", "the benchmark")
 
@@ -110,19 +112,20 @@ def reconstruct_and_score(est: KinematicEstimates, settings: Settings, estimates
                   f"loss {p.best_loss:.4g} ({p.elapsed_s:.0f} s)   ", end="", file=sys.stderr, flush=True)
 
     t0 = time.perf_counter()
+    setup = pipeline.prepare(est, placement=settings.placement, video=video)
     if kinematics_only:
-        setup = pipeline.prepare(est, placement=settings.placement)
         rep = {"kinematics": metrics.track_metrics(setup.body, setup.kin_qpos_frames, setup.kin_landmarks_world,
                                                    setup.scene, estimates_2d, reference, setup.bad_frames),
-               "physics": None}
+               "physics": None, "ground_from": setup.ground_from}
         return rep, setup.scene, time.perf_counter() - t0
-    res = pipeline.reconstruct(est, scene=None, settings=settings, progress=progress, cancel=None)
+    res = pipeline.reconstruct(est, settings=settings, progress=progress, cancel=None, setup=setup)
     if not quiet:
         print(file=sys.stderr)
     if result_path is not None:
         res.save(result_path)
     rep = metrics.report(res, estimates=estimates_2d, reference=reference)
     rep["first_evaluation_s"] = seen["first_s"]
+    rep["ground_from"] = setup.ground_from
     return rep, res.scene, time.perf_counter() - t0
 
 

@@ -9,7 +9,9 @@ four views, DLT-triangulated with confidence weights (triangulate.py) and expres
 camera's frame (a 'blazepose33' KinematicEstimates). MPJPE-2d is against the input's own 2D.
 
 ground_angle_deg: angle between the estimated ground's normal (result.scene) and the
-calibration's vertical, both in the camera frame (target <= 3 deg). ground_height_m: height of the
+calibration's vertical, both in the camera frame (target <= 3 deg). The ground's tilt comes from
+the camera's video, as `diffphy reconstruct --video` takes it (its vertical lines,
+image_vertical.py), or with --ground-from feet from the feet alone; ground_from says which. ground_height_m: height of the
 estimated ground in the calibration world, assuming the two planes are parallel (the subject
 stands on a raised platform, so about the triangulated feet's height is right, not 0).
 reference_floor_tilt_deg: tilt of a plane through the lowest triangulated foot keypoints (about
@@ -115,7 +117,7 @@ def ground_height_m(world_from_camera: np.ndarray, cam: triangulate.CalibratedCa
 
 def run_pose2sim(data_dir: Path, camera_name: str, settings: Settings, frames: tuple[int, int] | None = None,
                  run_mediapipe: bool = False, quiet: bool = False, kinematics_only: bool = False,
-                 result_path: Path | str | None = None) -> dict:
+                 result_path: Path | str | None = None, ground_from: str = "auto") -> dict:
     t0 = time.perf_counter()
     data_dir = Path(data_dir)
     cams = triangulate.load_qca(data_dir / CALIB)
@@ -131,7 +133,11 @@ def run_pose2sim(data_dir: Path, camera_name: str, settings: Settings, frames: t
     cam = cams[camera_name]
     est = views[camera_name]
     ref = reference_estimates(pts_w, n_views, cam, est.fps, est.image_size)
-    rep, scene, rec_s = reconstruct_and_score(est, settings, est, ref, quiet, kinematics_only, result_path)
+    video = data_dir / VIDEO.format(cam=camera_name) if ground_from == "auto" else None
+    if video is not None and not video.exists():
+        raise InputError(video, f"the video of {camera_name} is missing (its vertical lines set the ground).",
+                         "pass the data folder that holds video/, or --ground-from feet.", "video")
+    rep, scene, rec_s = reconstruct_and_score(est, settings, est, ref, quiet, kinematics_only, result_path, video)
     feet = [skeleton.BLAZEPOSE33.index(k) for k in FOOT_KEYPOINTS]
     foot_z = np.nanmin(pts_w[:, feet, 2], axis=1)
     return {
@@ -173,6 +179,9 @@ def register(bsub: argparse._SubParsersAction) -> None:
     p.add_argument("--camera", default="cam01", help="the camera whose keypoints are the monocular input")
     p.add_argument("--frames", default=None, help="START:STOP frames of the clip (default all)")
     p.add_argument("--run-mediapipe", action="store_true", help="run MediaPipe on the videos instead of reading the npz files")
+    p.add_argument("--ground-from", choices=("auto", "feet"), default="auto",
+                   help="auto: the ground's tilt from the camera's video (its vertical lines), else the feet; "
+                        "feet: from the feet's still contacts only (default: auto)")
     add_settings_args(p)
     p.set_defaults(func=run)
 
@@ -181,9 +190,9 @@ def run(args: argparse.Namespace) -> int:
     settings = make_settings(args)
     data_dir = args.data_dir if args.data_dir is not None else default_data_dir()
     out = run_pose2sim(data_dir, args.camera, settings, _frames(args.frames), args.run_mediapipe, args.quiet,
-                       args.kinematics_only, args.result)
+                       args.kinematics_only, args.result, args.ground_from)
     write_and_print(out, args.json,
                     f"pose2sim: {out['camera']}, {out['frames']} frames @ {out['fps']:g} fps, ground "
-                    f"{out['ground_angle_deg']:.2f} deg off the vertical, at {_m(out['ground_height_m'])} "
+                    f"{out['ground_angle_deg']:.2f} deg off the vertical (tilt from the {out['ground_from']}), at {_m(out['ground_height_m'])} "
                     f"(feet {_m(out['foot_height_m'])}), {out['wall_s']:.0f} s on {out['machine']}")
     return 0

@@ -13,7 +13,11 @@ from . import settings_args
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("reconstruct", help="physics-based reconstruction of a clip (writes result.npz + metrics.json)")
     p.add_argument("estimates", help="KinematicEstimates .npz (see `diffphy import`)")
-    p.add_argument("--video", help="the clip's video (checks the frame count)")
+    p.add_argument("--video", help="the clip's video: checks the frame count, and its vertical lines (door and "
+                   "window frames, walls) set the ground's tilt")
+    p.add_argument("--ground-from", choices=("auto", "feet"), default="auto",
+                   help="auto: the video's vertical lines where --video shows them, else the feet's still "
+                        "contacts; feet: always the feet (default: auto)")
     p.add_argument("--out", default="out", help="output folder (default: out)")
     p.add_argument("--reference", help="ground truth (KinematicEstimates .npz) for MPJPE-G/MPJPE/PA")
     settings_args.add(p)
@@ -85,7 +89,9 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     body = body_from_estimates(est, args.height, args.mass) if (args.height or args.mass) else None
-    setup = pipeline.prepare(est, body=body, placement=settings.placement)
+    video_for_ground = args.video if args.ground_from == "auto" else None
+    setup = pipeline.prepare(est, body=body, placement=settings.placement, video=video_for_ground)
+    print(f"ground: {pipeline.ground_line(setup)}", file=sys.stderr)
     if settings.placement == "keypoints" and (moved := placement.correction_summary(est)):
         print(moved, file=sys.stderr)
     for w in plausibility.check_ground(setup, est, args.estimates):
@@ -110,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
     ckpt.unlink(missing_ok=True)  # the result holds everything now; a stale checkpoint would mislead --resume
     rep = metrics.report(res, est, ref)
     rep["wall_s"] = time.time() - t0
+    rep["ground_from"] = setup.ground_from
     (out / "metrics.json").write_text(json.dumps(rep, indent=2))
     print(metrics.format_table(rep) if hasattr(metrics, "format_table") else json.dumps(rep, indent=2))
     print(f"wrote {out / 'result.npz'} and {out / 'metrics.json'} ({rep['wall_s']:.1f}s)")
