@@ -2,11 +2,10 @@
 up direction is known: hand-drawn scenes and the calibrated Pose2Sim cameras."""
 import numpy as np
 import pytest
+from conftest import SHARED_DATA
 
 from diffphy_core import image_vertical, pipeline, triangulate
 from diffphy_core.bench import pose2sim
-
-from conftest import SHARED_DATA
 
 W, H = 960, 720
 INTRINSICS = np.array([800.0, 800.0, W / 2, H / 2])
