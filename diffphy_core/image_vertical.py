@@ -54,7 +54,7 @@ class ImageVertical:
     n_frames: int
 
     def describe(self) -> str:
-        return f"{self.n_segments} vertical line segments in {self.n_frames} video frames"
+        return f"{self.n_segments} segments in {self.n_frames} frames"
 
 
 def line_segments_px(gray: np.ndarray) -> np.ndarray:

@@ -118,6 +118,6 @@ def test_prepare_with_the_video_puts_the_ground_along_its_vertical():
     est = pose2sim.view_estimates(SHARED_DATA, {"cam04": cam})["cam04"]
     video = SHARED_DATA / pose2sim.VIDEO.format(cam="cam04")
     setup = pipeline.prepare(est, video=video)
-    assert setup.ground_from == "video" and "vertical line segments" in pipeline.ground_line(setup)
+    assert setup.ground_from == "video" and "vertical lines (" in pipeline.ground_line(setup)
     assert _angle_deg(setup.scene.world_from_camera[2, :3], cam.R[:, 2]) < 1.0
     assert pipeline.prepare(est).ground_from == "feet"
