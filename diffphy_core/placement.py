@@ -74,7 +74,8 @@ def solve_translation(points_m: np.ndarray, uv_px: np.ndarray, weights: np.ndarr
 
 def solve_translations(points_m: np.ndarray, uv_px: np.ndarray, weights: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
     """Per-frame solve_translation: (T, K, 3), (T, K, 2), (T, K) -> (T, 3) metres (NaN rows if unsolvable)."""
-    return np.stack([solve_translation(points_m[t], uv_px[t], weights[t], intrinsics) for t in range(points_m.shape[0])])
+    rows = [solve_translation(points_m[t], uv_px[t], weights[t], intrinsics) for t in range(points_m.shape[0])]
+    return np.stack(rows) if rows else np.zeros((0, 3))  # T = 0: every frame marked bad
 
 
 def sideways_given_depth(points_m: np.ndarray, uv_px: np.ndarray, weights: np.ndarray, intrinsics: np.ndarray,

@@ -1,5 +1,7 @@
 """placement: the body's camera-frame translation from its 2D keypoints, checked against hand-made
 geometry (a rigid body at a known place, pinhole projections computed here)."""
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -126,3 +128,13 @@ def test_the_user_is_told_how_far_the_keypoints_moved_the_body():
     true_cm = 100 * np.median(0.03 * truth.mean(1)[:, 2])  # the error moved the centre by 3 % of it
     assert abs(depth_cm - true_cm) < 0.2 and "--placement estimator" in moved
     assert placement.correction_summary(_estimates(truth, _project(truth))) is None
+
+
+def test_a_clip_with_every_frame_marked_bad_is_left_where_it_is():
+    """The studio reopens a project whose user marked every frame bad (found by the crash test):
+    nothing can be solved, so nothing moves, and nothing raises."""
+    truth = _walk(T=12, seed=5)
+    est3d = _off_in_depth(truth, np.full(12, 0.03))
+    est = dataclasses.replace(_estimates(est3d, _project(truth)), bad_frames=np.ones(12, bool))
+    out = placement.place_by_keypoints(est).joints_3d
+    assert np.allclose(out, est3d)
