@@ -172,5 +172,5 @@ def vertical_from_video(video_path: Path | str, intrinsics: np.ndarray, up_hint_
 
     info = video.probe(video_path)
     picks = np.unique(np.linspace(0, info.n_frames - 1, max(1, min(n_frames, info.n_frames))).round().astype(int))
-    frames = [cv2.cvtColor(video.read_frame(video_path, int(i)), cv2.COLOR_RGB2GRAY) for i in picks]
+    frames = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in video.read_frames(video_path, picks)]
     return vertical_from_frames(frames, intrinsics, up_hint_cam, max_tilt_deg)

@@ -81,21 +81,32 @@ def probe(path: Path | str) -> VideoInfo:
 
 def read_frame(path: Path | str, i: int) -> np.ndarray:
     """Frame i (0-based) as RGB uint8 (H, W, 3)."""
+    return read_frames(path, [i])[0]
+
+
+def read_frames(path: Path | str, indices: Iterable[int]) -> list[np.ndarray]:
+    """Frames at the given 0-based indices, as RGB uint8 (H, W, 3), in the order asked: one probe
+    and one open for all of them (each seek decodes from the nearest key frame)."""
     cv2 = _cv2()
     path = Path(path)
     info = probe(path)
-    if not 0 <= i < info.n_frames:
-        raise InputError(path, f"frame {i} is out of range: the video has {info.n_frames} frames.",
-                         f"use a frame index in 0..{info.n_frames - 1}.", "frame")
+    idx = [int(i) for i in indices]
+    for i in idx:
+        if not 0 <= i < info.n_frames:
+            raise InputError(path, f"frame {i} is out of range: the video has {info.n_frames} frames.",
+                             f"use a frame index in 0..{info.n_frames - 1}.", "frame")
     cap = _open(path)
+    frames = []
     try:
-        cap.set(cv2.CAP_PROP_POS_FRAMES, int(i))
-        ok, frame = cap.read()
+        for i in idx:
+            cap.set(cv2.CAP_PROP_POS_FRAMES, i)
+            ok, frame = cap.read()
+            if not ok or frame is None:
+                raise InputError(path, f"frame {i} could not be decoded (the file may be truncated).", _FIX_VIDEO, "frame")
+            frames.append(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
     finally:
         cap.release()
-    if not ok or frame is None:
-        raise InputError(path, f"frame {i} could not be decoded (the file may be truncated).", _FIX_VIDEO, "frame")
-    return cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+    return frames
 
 
 def iter_frames(path: Path | str, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:

@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .. import metrics
+from .. import ground, metrics
 from ..errors import DiffPhyError, InputError
 
 if TYPE_CHECKING:
@@ -133,7 +133,7 @@ def up_angle_deg(world_from_camera: np.ndarray, true_up_in_camera: np.ndarray) -
     """Angle (degrees) between an estimated world's z axis, seen from the camera, and a true up vector
     given in the camera frame. world_from_camera maps camera points to the world, so its rotation's
     third row is the world z axis in camera coordinates."""
-    up_est = np.asarray(world_from_camera, np.float64)[2, :3]
+    up_est = ground.up_in_camera(world_from_camera)
     up_true = np.asarray(true_up_in_camera, np.float64)
     c = float(up_est @ up_true / (np.linalg.norm(up_est) * np.linalg.norm(up_true)))
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
@@ -201,7 +201,7 @@ def run_accuracy(mocap: Path, protocol: str, seconds: float, start_s: float, set
     t0 = time.perf_counter()
     est, clean, world_from_camera = make_inputs(mocap, protocol, seconds, start_s, settings.seed)
     rep, scene, rec_s = reconstruct_and_score(est, settings, clean, clean, quiet, kinematics_only, result_path)
-    true_up = np.asarray(world_from_camera)[2, :3]  # the mocap's z axis in the camera frame
+    true_up = ground.up_in_camera(world_from_camera)  # the mocap's z axis in the camera frame
     return {
         "benchmark": "accuracy", "protocol": protocol, "mocap": Path(mocap).name, "start_s": start_s,
         "seconds": seconds, "fps": VIDEO_FPS, "frames": clean.n_frames,

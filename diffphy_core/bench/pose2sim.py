@@ -11,8 +11,8 @@ camera's frame (a 'blazepose33' KinematicEstimates). MPJPE-2d is against the inp
 ground_angle_deg: angle between the estimated ground's normal (result.scene) and the
 calibration's vertical, both in the camera frame (target <= 3 deg). The ground's tilt comes from
 the camera's video, as `diffphy reconstruct --video` takes it (its vertical lines,
-image_vertical.py), or with --ground-from feet from the feet alone; ground_from says which. ground_height_m: height of the
-estimated ground in the calibration world, assuming the two planes are parallel (the subject
+image_vertical.py), or with --ground-from feet from the feet alone; ground_from says which.
+ground_height_m: height of the estimated ground in the calibration world, assuming the two planes are parallel (the subject
 stands on a raised platform, so about the triangulated feet's height is right, not 0).
 reference_floor_tilt_deg: tilt of a plane through the lowest triangulated foot keypoints (about
 1 deg on the Pose2Sim clip: the platform is level, so the calibration's vertical is the truth).
