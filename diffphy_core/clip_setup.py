@@ -29,6 +29,9 @@ class Setup:
     #: of the video, image_vertical) or "feet" (the body's still contacts, ground.estimate_ground)
     ground_from: str = "given"
     ground_note: str = ""  # e.g. how many line segments made the video's vertical
+    #: (T,) bool: frames whose left and right labels the estimator exchanged and prepare exchanged
+    #: back (side_swaps); None: not looked for
+    swapped_frames: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:

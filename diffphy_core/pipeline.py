@@ -125,10 +125,11 @@ def prepare(est: KinematicEstimates, scene: Scene | None = None, body: body_mod.
     video: the clip's video (a fixed camera, the estimates' intrinsics); where its straight lines
     show the scene's vertical (image_vertical), the estimated ground is perpendicular to it and
     eq. 1 places its height; without one, or without such lines, the feet decide its tilt."""
-    from . import filtering, ground, plausibility
+    from . import filtering, ground, plausibility, side_swaps
     from .placement import placed
 
     est = plausibility.screened(est)  # refuses implausible estimates before any compute; marks jump frames bad
+    est, swapped = side_swaps.unswapped(est)
     est = placed(est, placement)
     est = filtering.filter_estimates(est, temporal_filter)
     lm3, lm2, conf = est.landmarks()
@@ -169,7 +170,7 @@ def prepare(est: KinematicEstimates, scene: Scene | None = None, body: body_mod.
     return Setup(fps=est.fps, body=shape, scene=scene, intrinsics=np.asarray(est.intrinsics, np.float64),
                  image_size=tuple(est.image_size), kin_qpos_frames=qpos, kin_qvel_frames=qvel,
                  kin_landmarks_world=lm_w, keypoints_2d=lm2, confidence=np.where(bad[:, None], 0.0, conf),
-                 bad_frames=bad, ground_from=ground_from, ground_note=ground_note)
+                 bad_frames=bad, ground_from=ground_from, ground_note=ground_note, swapped_frames=swapped)
 
 
 def ground_line(setup: Setup) -> str:
@@ -179,6 +180,18 @@ def ground_line(setup: Setup) -> str:
     if setup.ground_from == "feet":
         return "tilt and height from the feet's still contacts (no video, or no vertical lines found in it)"
     return "given"
+
+
+def swap_line(setup: Setup) -> str:
+    """One line on the frames whose left and right labels prepare exchanged back, or "" (none)."""
+    from .side_swaps import describe
+
+    frames = setup.swapped_frames
+    if frames is None or not np.any(frames):
+        return ""
+    n = int(np.sum(frames))
+    return (f"left/right: the estimates exchange the body's sides in {n} frame{'s' * (n != 1)} "
+            f"({describe(frames)}); they were exchanged back")
 
 
 #: percentile over frames of the lowest foot point that `sole_height_corrected` puts on the floor:
@@ -310,5 +323,8 @@ def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_
                   # soft joins: how far (mm) each window's start moved off its predecessor's state
                   "join_jumps_mm": [round(1e3 * float(j), 1) for j in out.join_jumps_m],
                   "guarded_windows": [int(w) for w in out.guarded_windows],
+                  # frames whose sides prepare exchanged back (side_swaps): metrics.report compares
+                  # their 2D with the estimates' keypoints exchanged the same way
+                  "swapped_frames": [] if setup.swapped_frames is None else np.flatnonzero(setup.swapped_frames).tolist(),
                   "steps_per_frame": plan.steps_per_frame, "window_frames": plan.frames,
                   "window_starts": plan.starts})

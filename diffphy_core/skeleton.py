@@ -171,6 +171,22 @@ CONVENTION_NAMES: dict[str, tuple[str, ...]] = {
 }
 
 
+def mirror_permutation(convention: str) -> np.ndarray:
+    """(K,) index of each keypoint's left/right mirror image in `convention` (itself if central)."""
+    names = CONVENTION_NAMES[convention]
+
+    def mirror(n: str) -> str:
+        for a, b in (("left", "right"), ("right", "left"), ("l_", "r_"), ("r_", "l_")):
+            if n.startswith(a):
+                return b + n[len(a):]
+        for a, b in (("_left", "_right"), ("_right", "_left")):
+            if n.endswith(a):
+                return n[: -len(a)] + b
+        return n
+
+    return np.array([names.index(mirror(n)) if mirror(n) in names else i for i, n in enumerate(names)])
+
+
 def landmark_matrix(convention: str) -> tuple[np.ndarray, np.ndarray]:
     """Linear map from a convention's keypoints to our landmarks.
 

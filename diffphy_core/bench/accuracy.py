@@ -116,7 +116,8 @@ def reconstruct_and_score(est: KinematicEstimates, settings: Settings, estimates
     if kinematics_only:
         rep = {"kinematics": metrics.track_metrics(setup.body, setup.kin_qpos_frames, setup.kin_landmarks_world,
                                                    setup.scene, estimates_2d, reference, setup.bad_frames),
-               "physics": None, "ground_from": setup.ground_from}
+               "physics": None, "ground_from": setup.ground_from,
+               "swapped_frames": int(np.sum(setup.swapped_frames))}
         return rep, setup.scene, time.perf_counter() - t0
     res = pipeline.reconstruct(est, settings=settings, progress=progress, cancel=None, setup=setup)
     if not quiet:
@@ -126,6 +127,7 @@ def reconstruct_and_score(est: KinematicEstimates, settings: Settings, estimates
     rep = metrics.report(res, estimates=estimates_2d, reference=reference)
     rep["first_evaluation_s"] = seen["first_s"]
     rep["ground_from"] = setup.ground_from
+    rep["swapped_frames"] = int(np.sum(setup.swapped_frames))  # sides exchanged back (side_swaps)
     return rep, res.scene, time.perf_counter() - t0
 
 

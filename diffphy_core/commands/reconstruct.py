@@ -92,6 +92,8 @@ def run(args: argparse.Namespace) -> int:
     video_for_ground = args.video if args.ground_from == "auto" else None
     setup = pipeline.prepare(est, body=body, placement=settings.placement, video=video_for_ground)
     print(f"ground: {pipeline.ground_line(setup)}", file=sys.stderr)
+    if swaps := pipeline.swap_line(setup):
+        print(swaps, file=sys.stderr)
     if settings.placement == "keypoints" and (moved := placement.correction_summary(est)):
         print(moved, file=sys.stderr)
     for w in plausibility.check_ground(setup, est, args.estimates):
@@ -117,6 +119,7 @@ def run(args: argparse.Namespace) -> int:
     rep = metrics.report(res, est, ref)
     rep["wall_s"] = time.time() - t0
     rep["ground_from"] = setup.ground_from
+    rep["swapped_frames"] = res.settings.get("swapped_frames", [])
     (out / "metrics.json").write_text(json.dumps(rep, indent=2))
     print(metrics.format_table(rep) if hasattr(metrics, "format_table") else json.dumps(rep, indent=2))
     print(f"wrote {out / 'result.npz'} and {out / 'metrics.json'} ({rep['wall_s']:.1f}s)")

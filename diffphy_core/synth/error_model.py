@@ -72,22 +72,6 @@ def _smooth_noise(rng: np.random.Generator, T: int, dim: int, fps: float, sigma:
     return sigma / gain * gaussian_filter1d(w, sf, axis=0, mode="constant")[pad:pad + T]
 
 
-def mirror_permutation(convention: str) -> np.ndarray:
-    """(K,) index of each keypoint's left/right mirror image in `convention` (itself if central)."""
-    names = skeleton.CONVENTION_NAMES[convention]
-
-    def mirror(n: str) -> str:
-        for a, b in (("left", "right"), ("right", "left"), ("l_", "r_"), ("r_", "l_")):
-            if n.startswith(a):
-                return b + n[len(a):]
-        for a, b in (("_left", "_right"), ("_right", "_left")):
-            if n.endswith(a):
-                return n[: -len(a)] + b
-        return n
-
-    return np.array([names.index(mirror(n)) if mirror(n) in names else i for i, n in enumerate(names)])
-
-
 def _foot_weights(convention: str) -> np.ndarray:
     """(K,) how much each keypoint follows its foot's skate: 1 for ankle/heel/toe points, 0.5 for
     knees (so the shin keeps roughly its length), 0 elsewhere; negative for the right side."""
@@ -185,7 +169,7 @@ def corrupt(clean: KinematicEstimates, rng: np.random.Generator, params: ErrorPa
     # left/right swaps, then dropped frames
     dropped = _pick_frames(r_drop, T, int(round(p.drop_fraction * T)), p.drop_burst_frames, np.zeros(T, bool))
     swapped = _pick_frames(r_swap, T, int(round(p.swap_fraction * T)), 1, dropped)
-    perm = mirror_permutation(clean.convention)
+    perm = skeleton.mirror_permutation(clean.convention)
     kp2[swapped] = kp2[swapped][:, perm]
     Xc[swapped] = Xc[swapped][:, perm]
     conf[swapped] = conf[swapped][:, perm]
