@@ -111,6 +111,25 @@ def calibrate_body(shape: body_mod.BodyShape, qpos_cam: np.ndarray, lm3: np.ndar
     return shape, qpos_cam
 
 
+def placed_body(shape: body_mod.BodyShape, qpos_cam: np.ndarray, keypoints_px: np.ndarray, weights: np.ndarray,
+                intrinsics: np.ndarray, fps: float) -> np.ndarray:
+    """qpos_cam (T, 71) with each frame's root moved to where the body's own landmarks project onto
+    the 2D keypoints (T, 22, 2) px, weights (T, 22) (placement.corrections_m: depth smoothed over
+    0.6 s). The estimator's 3D has a size of its own, frame by frame (MediaPipe's torso shrinks by
+    12 % for half a second on Pose2Sim cam02), and the joints were placed by that size; the body
+    has one fixed size, and the simulation's 2D loss pulls it along the camera ray to where that
+    size fits the keypoints, away from a kinematic root placed otherwise (docs/method.md, Placement)."""
+    from . import placement
+
+    _, _, lm = body_mod.forward_kinematics(shape, *skeleton.split_qpos(qpos_cam))
+    corr = np.nan_to_num(placement.corrections_m(lm, keypoints_px, weights, intrinsics, float(fps)))
+    if np.abs(corr).max(initial=0.0) < placement.NO_CORRECTION_M:
+        return qpos_cam
+    out = np.array(qpos_cam, np.float64, copy=True)
+    out[:, :3] += corr
+    return out
+
+
 def prepare(est: KinematicEstimates, scene: Scene | None = None, body: body_mod.BodyShape | None = None,
             bad_frames: np.ndarray | None = None, calibrate: bool = True,
             temporal_filter: str = "savgol", placement: str = "keypoints",
@@ -121,7 +140,8 @@ def prepare(est: KinematicEstimates, scene: Scene | None = None, body: body_mod.
     temporal_filter: how the estimates' 3D joints and 2D keypoints are smoothed over time first
     (filtering.filter_estimates: "savgol", "one_euro", or "none" for input that is already smooth).
     placement: "keypoints" moves the 3D joints to where the 2D keypoints put them (placement.py),
-    before the filter; "estimator" keeps the estimator's translation (Settings.placement).
+    before the filter, and after retargeting the body to where its own landmarks project onto them
+    (`placed_body`); "estimator" keeps the estimator's translation (Settings.placement).
     video: the clip's video (a fixed camera, the estimates' intrinsics); where its straight lines
     show the scene's vertical (image_vertical), the estimated ground is perpendicular to it and
     eq. 1 places its height; without one, or without such lines, the feet decide its tilt."""
@@ -145,6 +165,9 @@ def prepare(est: KinematicEstimates, scene: Scene | None = None, body: body_mod.
         qpos_cam[better] = alt[better]
     if calibrate:
         shape, qpos_cam = calibrate_body(shape, qpos_cam, lm3, w, est.convention)
+    if placement == "keypoints":
+        w2 = np.where(np.isfinite(lm2).all(-1) & ~est.bad_mask()[:, None], conf, 0.0)
+        qpos_cam = placed_body(shape, qpos_cam, lm2, w2, est.intrinsics, est.fps)
     ground_from, ground_note = "given", ""
     if scene is None:
         wfc = ground.estimate_ground(shape, qpos_cam, fps=est.fps)

@@ -78,6 +78,25 @@ def solve_translations(points_m: np.ndarray, uv_px: np.ndarray, weights: np.ndar
     return np.stack(rows) if rows else np.zeros((0, 3))  # T = 0: every frame marked bad
 
 
+def smoothed_translations(points_m: np.ndarray, uv_px: np.ndarray, weights: np.ndarray, intrinsics: np.ndarray,
+                          fps: float) -> np.ndarray:
+    """(T, 3) m: per-frame `solve_translations`, the depth smoothed over time as the correction of
+    `keypoint_corrections_m` is (Savitzky-Golay, DEPTH_ORDER over DEPTH_WINDOW_S) and the sideways
+    part solved again at that depth. For importers that place root-relative poses by their 2D: per
+    frame the depth jitters by centimetres and follows every change of the estimator's pose scale
+    (module docstring), and their joints then fit their keypoints, so `place_by_keypoints` has
+    nothing left to smooth. Unsolvable frames stay NaN; a clip too short for the window keeps the
+    per-frame solve."""
+    t = solve_translations(points_m, uv_px, weights, intrinsics)
+    ok = np.isfinite(t).all(-1) & (t[:, 2] > 0) if t.size else np.zeros(0, bool)
+    m = int(np.floor(0.5 * DEPTH_WINDOW_S * float(fps) + 1e-9)) if np.isfinite(fps) else 0
+    if ok.sum() <= DEPTH_ORDER + 1 or 2 * m + 1 < DEPTH_ORDER + 2:
+        return t
+    tz = filtering.savgol(np.where(ok, t[:, 2], np.nan), float(fps), window_s=DEPTH_WINDOW_S, order=DEPTH_ORDER)
+    xy = sideways_given_depth(points_m, uv_px, weights, intrinsics, np.nan_to_num(tz, nan=1.0))
+    return np.where(ok[:, None], np.concatenate([xy, tz[:, None]], -1), np.nan)
+
+
 def sideways_given_depth(points_m: np.ndarray, uv_px: np.ndarray, weights: np.ndarray, intrinsics: np.ndarray,
                          tz_m: np.ndarray) -> np.ndarray:
     """(T, 2) tx, ty (m) that best project points + (tx, ty, tz) onto uv when the depth tz (T,) is
@@ -96,43 +115,50 @@ def sideways_given_depth(points_m: np.ndarray, uv_px: np.ndarray, weights: np.nd
         return np.stack([tx, ty], -1) / w.sum(1)[:, None]
 
 
-def keypoint_corrections_m(est: KinematicEstimates) -> np.ndarray:
-    """(T, 3) m: how far each frame's 3D joints move so that they project onto their 2D keypoints
-    (the depth part smoothed over time; module docstring). Frames that cannot be solved (fewer than
-    MIN_POINTS keypoints with weight, a bad frame) take the correction of their neighbours,
-    interpolated (held at the ends); a frame without 3D joints gets NaN. All zeros when no frame
-    can be solved."""
-    j = np.asarray(est.joints_3d, np.float64)
+def corrections_m(points_m: np.ndarray, uv_px: np.ndarray, weights: np.ndarray, intrinsics: np.ndarray,
+                  fps: float) -> np.ndarray:
+    """(T, 3) m: how far each frame's points (T, K, 3) (camera frame) move so that they project onto
+    uv_px (T, K, 2) with weights (T, K) (the depth part smoothed over time; module docstring).
+    Frames that cannot be solved (fewer than MIN_POINTS points with weight) take the correction of
+    their neighbours, interpolated (held at the ends); a frame without finite points gets NaN. All
+    zeros when no frame can be solved."""
+    j = np.asarray(points_m, np.float64)
     T = j.shape[0]
     finite3 = np.isfinite(j).all(-1)
     with np.errstate(invalid="ignore"):
         centre = np.where(finite3[..., None], j, 0.0).sum(1) / finite3.sum(1)[:, None]  # (T, 3), NaN if none
     rel = j - centre[:, None]
-    uv = np.asarray(est.keypoints_2d, np.float64)
-    w = np.where(finite3 & np.isfinite(uv).all(-1), np.nan_to_num(np.asarray(est.confidence_2d, np.float64)), 0.0)
-    w[est.bad_mask()] = 0.0
+    uv = np.asarray(uv_px, np.float64)
+    w = np.where(finite3 & np.isfinite(uv).all(-1), np.nan_to_num(np.asarray(weights, np.float64)), 0.0)
     solvable = ((w > 0).sum(1) >= MIN_POINTS) & np.isfinite(centre).all(-1)
     t = np.full((T, 3), np.nan)
-    t[solvable] = solve_translations(rel[solvable], uv[solvable], w[solvable], est.intrinsics)
+    t[solvable] = solve_translations(rel[solvable], uv[solvable], w[solvable], intrinsics)
     solvable &= np.isfinite(t).all(-1) & (t[:, 2] > 0)
     if not solvable.any():
         return np.where(np.isfinite(centre), 0.0, np.nan)
     frames = np.arange(T)
     dz = np.where(solvable, t[:, 2] - centre[:, 2], np.nan)
     if solvable.sum() > DEPTH_ORDER + 1:
-        fps = float(est.fps)
-        m = int(np.floor(0.5 * DEPTH_WINDOW_S * fps + 1e-9))
+        m = int(np.floor(0.5 * DEPTH_WINDOW_S * float(fps) + 1e-9)) if np.isfinite(fps) else 0
         if 2 * m + 1 >= DEPTH_ORDER + 2:
-            dz = filtering.savgol(dz, fps, window_s=DEPTH_WINDOW_S, order=DEPTH_ORDER)
+            dz = filtering.savgol(dz, float(fps), window_s=DEPTH_WINDOW_S, order=DEPTH_ORDER)
     dz = np.interp(frames, frames[solvable], dz[solvable])
     tz = centre[:, 2] + dz
-    sideways = sideways_given_depth(rel, uv, w, est.intrinsics, tz)
+    sideways = sideways_given_depth(rel, uv, w, intrinsics, tz)
     dxy = sideways - centre[:, :2]
     ok_xy = solvable & np.isfinite(dxy).all(-1)
     dxy = np.stack([np.interp(frames, frames[ok_xy], dxy[ok_xy, i]) for i in range(2)], -1) if ok_xy.any() else np.zeros((T, 2))
     corr = np.concatenate([dxy, dz[:, None]], -1)
     corr[~np.isfinite(centre).all(-1)] = np.nan
     return corr
+
+
+def keypoint_corrections_m(est: KinematicEstimates) -> np.ndarray:
+    """(T, 3) m: how far each frame's 3D joints move so that they project onto their 2D keypoints
+    (`corrections_m`, confidences as weights, bad frames left out)."""
+    w = np.nan_to_num(np.asarray(est.confidence_2d, np.float64)).copy()
+    w[est.bad_mask()] = 0.0
+    return corrections_m(est.joints_3d, est.keypoints_2d, w, est.intrinsics, float(est.fps))
 
 
 def place_by_keypoints(est: KinematicEstimates) -> KinematicEstimates:

@@ -46,6 +46,28 @@ def test_from_mediapipe_arrays_synthetic():
     assert (est.confidence_2d[2] == 0).all()
 
 
+def test_mediapipe_depth_is_smoothed_over_time():
+    """2.5 px of keypoint noise on a body walking away at 1 m/s (60 fps): a per-frame solve's depth
+    jitters by centimetres; the importer's is at least twice as close to the truth, and sideways
+    within 5 mm (rms)."""
+    rng = np.random.default_rng(3)
+    T, fps = 120, 60.0
+    rel = np.repeat(_body(rng, 33)[None], T, 0)
+    t_true = np.stack([0.2 * np.sin(np.arange(T) / 30), np.full(T, 0.05), 3.0 + np.arange(T) / fps], -1)
+    uv = _project(rel + t_true[:, None]) + rng.normal(0, 2.5, (T, 33, 2))
+    vis = np.full((T, 33), 0.9)
+    kp = np.concatenate([uv, np.zeros((T, 33, 1)), vis[..., None]], -1)
+    est = mediapipe_video.from_mediapipe_arrays(kp, rel, fps, 640, 480, intrinsics=K)
+    t_est = est.joints_3d.mean(1) - rel.mean(1)
+    from diffphy_core import placement
+
+    per_frame = placement.solve_translations(rel, uv, vis, K)
+    raw_rms = np.sqrt(np.mean((per_frame[:, 2] - t_true[:, 2]) ** 2))
+    rms = np.sqrt(np.mean((t_est[:, 2] - t_true[:, 2]) ** 2))
+    assert raw_rms > 0.01 and rms < 0.5 * raw_rms
+    assert np.sqrt(np.mean((t_est[:, :2] - t_true[:, :2]) ** 2)) < 0.005
+
+
 def test_mediapipe_npz_missing_key(tmp_path):
     p = tmp_path / "mp.npz"
     np.savez(p, keypoints_2d_px=np.zeros((3, 33, 4)), video_fps=30.0, width=640, height=480)

@@ -138,3 +138,29 @@ def test_a_clip_with_every_frame_marked_bad_is_left_where_it_is():
     est = dataclasses.replace(_estimates(est3d, _project(truth)), bad_frames=np.ones(12, bool))
     out = placement.place_by_keypoints(est).joints_3d
     assert np.allclose(out, est3d)
+
+
+def test_the_retargeted_body_is_moved_to_where_its_own_landmarks_fit_the_keypoints():
+    """The demo body walking, its 2D its own landmarks' projection; the kinematic root placed 12 %
+    too near (as an estimator whose 3D is 12 % small places it). pipeline.placed_body puts the root
+    back within 2 mm; a track that already fits is returned as it is."""
+    from diffphy_core import body as body_mod
+    from diffphy_core import pipeline, skeleton, synth
+
+    spec = synth.motion.load_motion()
+    shape = synth.motion.demo_body(spec)
+    q_world = synth.motion.motion_qpos(spec, shape, 2.0)
+    Twc, Kd, _ = synth.motion.demo_camera(spec)
+    from diffphy_core import ground
+
+    q_cam = ground.qpos_to_camera(q_world, Twc)
+    _, _, lm = body_mod.forward_kinematics(shape, *skeleton.split_qpos(q_cam))
+    uv = _project(lm, Kd)
+    w = np.full(uv.shape[:2], 0.9)
+    assert pipeline.placed_body(shape, q_cam, uv, w, Kd, spec.fps) is q_cam
+    near = q_cam.copy()
+    near[:, :3] = q_cam[:, :3] - 0.12 * lm.mean(1)  # every landmark's centre 12 % nearer along its ray
+    out = pipeline.placed_body(shape, near, uv, w, Kd, spec.fps)
+    assert np.linalg.norm(near[:, :3] - q_cam[:, :3], axis=-1).min() > 0.3
+    assert np.linalg.norm(out[:, :3] - q_cam[:, :3], axis=-1).max() < 0.002
+    np.testing.assert_array_equal(out[:, 3:], q_cam[:, 3:])

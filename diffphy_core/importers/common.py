@@ -1,5 +1,5 @@
 """Helpers shared by the importers: reading array files safely, length-unit detection, intrinsics
-(placing root-relative poses from their 2D keypoints is placement.solve_translations).
+(placing root-relative poses from their 2D keypoints is placement.smoothed_translations).
 
 Units: metres for 3D, pixels for 2D; intrinsics are (fx, fy, cx, cy) in pixels.
 """

@@ -93,7 +93,7 @@ def load_h36m(path: Path | str, fps: float | None, width: int | None, height: in
             raise InputError(path, "the poses are root-relative (pelvis at the origin), so their place in the camera frame is unknown.",
                              "pass the 2D keypoints they were lifted from (--keypoints2d FILE.npy, (T, 17, 2) px) "
                              "to solve the translation.", "positions_3d")
-        t = placement.solve_translations(j3, uv, conf, K_px)
+        t = placement.smoothed_translations(j3, uv, conf, K_px, float(fps))
         j3 = j3 + t[:, None, :]
     if uv is None:
         uv = camera.project(j3, K_px)

@@ -27,8 +27,10 @@ sign flip either puts it behind the camera or raises the error to 29-490 px.
 
 The global translation t of each frame is not assumed: it is the least-squares solution of the
 linearised reprojection of (world landmark + t) onto the 2D landmarks, weighted by visibility
-(placement.solve_translation), the way the paper places VIBE's root-relative poses. Frames without a
-detection get NaN keypoints and confidence 0.
+(placement.solve_translation), the way the paper places VIBE's root-relative poses, with its depth
+smoothed over 0.6 s (placement.smoothed_translations): per frame it jitters by centimetres and
+jumps with every change of the world landmarks' scale (Pose2Sim cam02: 25 cm between neighbouring
+frames at 60 fps), which no body does. Frames without a detection get NaN keypoints and confidence 0.
 """
 from __future__ import annotations
 
@@ -75,10 +77,10 @@ def from_mediapipe_arrays(keypoints_2d_px: np.ndarray, world_landmarks_3d_m: np.
     detected = np.isfinite(uv).all(-1) & np.isfinite(rel).all(-1)
     vis = np.where(detected, vis, 0.0)
     uv = np.where(detected[..., None], uv, np.nan)
-    t = placement.solve_translations(rel, uv, vis, K_px)
+    fps = float(np.asarray(fps, np.float64).reshape(-1)[0]) if np.size(fps) else float("nan")
+    t = placement.smoothed_translations(rel, uv, vis, K_px, fps)
     joints = rel + t[:, None, :]
     joints[~detected] = np.nan
-    fps = float(np.asarray(fps, np.float64).reshape(-1)[0]) if np.size(fps) else float("nan")
     return KinematicEstimates(fps=fps, image_size=(w, h), intrinsics=K_px, convention=CONVENTION,
                               keypoints_2d=uv, confidence_2d=vis, joints_3d=joints)
 
