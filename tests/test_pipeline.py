@@ -84,11 +84,13 @@ def test_estimator_joint_rotations_seed_the_retargeting(demo_dir):
     assert err(with_rot) < 0.03
 
 
-@pytest.mark.parametrize("join,candidates", [("continuous", 1), ("soft", 1), ("soft", 2)])
+# batched candidates (2 whole-clip points per call) are checked row by row against single evaluations,
+# and run, in test_batched_rows_equal_single_evaluations_and_a_batched_run_descends; a third case
+# here compiled a batched parallel objective of its own (111 s of the suite on the 2-core box)
+@pytest.mark.parametrize("join,candidates", [("continuous", 1), ("soft", 1)])
 def test_parallel_mode_batches_windows_and_replays_by_join(demo_setup, demo_estimates, tiny_settings,
                                                            tiny_objective, join, candidates):
-    """The GPU path on the CPU: all windows in one batched objective (and with 2 basin candidates,
-    2 whole-clip points per call), then replayed in order: continuous joins as one simulation, soft
+    """The GPU path on the CPU: all windows in one batched objective, then replayed in order: continuous joins as one simulation, soft
     joins from each window's optimised start, with the jump the stitched per-step track shows at
     each join reported."""
     settings = dataclasses.replace(tiny_settings, mode="parallel", basin_steps=candidates, join=join,

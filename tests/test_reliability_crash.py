@@ -116,7 +116,10 @@ def test_sigkill_the_studio_then_restart_restores_edits_and_result(tmp_path, see
         res = st.tracks.result
         assert res is not None
         assert int(res.loss_history[0]) in (last["result"], last["result"] + 3)
-        np.testing.assert_array_equal(res.qpos_frames, st.tracks.kin_qpos)
+        # intact: the stand-in stored the kinematic track of the child's start (before its bad-frame
+        # edits, which move the placement of the track shown now) as both motions
+        assert res.qpos_frames.shape == st.tracks.kin_qpos.shape
+        np.testing.assert_array_equal(res.qpos_frames, res.kin_qpos_frames)
         # and the history survived: undo takes back the last edit
         label = s.undo()
         assert label in ("add box", "bad frames")
