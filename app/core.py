@@ -41,8 +41,7 @@ def build_tracks(session: Session) -> Tracks:
                 placement=placement_of(session),
                 kin_qpos=np.asarray(setup.kin_qpos_frames), kin_landmarks=np.asarray(setup.kin_landmarks_world),
                 reference=ref if ref is not None and ref.n_frames == est.n_frames else None,
-                warnings=tuple(plausibility.setup_warnings(est, setup, session.estimates_name))
-                + ((swaps,) if (swaps := pipeline.swap_line(setup)) else ()))
+                warnings=tuple(plausibility.setup_warnings(est, setup, session.estimates_name)))
     res = session.load_result()
     if res is not None and fits(res, tr.n_frames):
         tr = with_result(tr, res)

@@ -205,18 +205,6 @@ def ground_line(setup: Setup) -> str:
     return "given"
 
 
-def swap_line(setup: Setup) -> str:
-    """One line on the frames whose left and right labels prepare exchanged back, or "" (none)."""
-    from .side_swaps import describe
-
-    frames = setup.swapped_frames
-    if frames is None or not np.any(frames):
-        return ""
-    n = int(np.sum(frames))
-    return (f"left/right: the estimates exchange the body's sides in {n} frame{'s' * (n != 1)} "
-            f"({describe(frames)}); they were exchanged back")
-
-
 #: percentile over frames of the lowest foot point that `sole_height_corrected` puts on the floor:
 #: below the median, so that flight phases of a run or a jump (no foot down) do not count
 SOLE_PERCENTILE = 25.0

@@ -27,11 +27,14 @@ the frames and the fix:
 (d) ground: after the ground fit, the median over frames of the lowest foot point's height more
     than 10 cm from the plane (above or below) is a warning naming the fix (set the ground in the
     studio); frames with a foot over a box are left out.
+(e) left/right: frames whose left and right labels the estimator exchanged, which pipeline.prepare
+    exchanged back (side_swaps), are named with a warning.
 
     warnings = check_estimates(est)          # (a)-(c): raises InputError, or returns warnings
     est = screened(est)                      # the same, with (c)'s frames added to est.bad_frames
     warnings += check_ground(setup, est)     # (d), after pipeline.prepare
-    all_warnings = setup_warnings(est, setup)   # (a)-(d) for the studio
+    warnings += check_side_swaps(setup, est) # (e) frames whose left and right prepare exchanged back
+    all_warnings = setup_warnings(est, setup)   # (a)-(e) for the studio
 """
 from __future__ import annotations
 
@@ -87,7 +90,7 @@ class PlausibilityWarning:
     """One finding for the user: which check, file and field, which frames (inclusive ranges),
     what is wrong and what to do. str() gives the one-line message."""
 
-    check: str  # "offscreen_2d" | "jump" | "ground"
+    check: str  # "offscreen_2d" | "jump" | "ground" | "side_swap"
     path: str
     field: str | None
     frames: tuple[tuple[int, int], ...]
@@ -392,7 +395,22 @@ def check_ground(setup: Setup, est: KinematicEstimates | None = None, path: Path
         "rotation until the feet stand on the grid), then reconstruct.")]
 
 
+def check_side_swaps(setup: Setup, est: KinematicEstimates, path: Path | str | None = None) -> list[PlausibilityWarning]:
+    """(e) the frames whose left and right labels pipeline.prepare exchanged back (side_swaps): the
+    user should know that the estimator lost the sides there, and may mark them bad."""
+    frames = setup.swapped_frames
+    if frames is None or not np.any(frames):
+        return []
+    ranges = frame_ranges(frames)
+    n = int(np.sum(frames))
+    return [PlausibilityWarning(
+        "side_swap", _path(est, path), "keypoints_2d", ranges,
+        f"the estimates exchange the body's left and right in {n} frame{'s' * (n != 1)} ({format_ranges(ranges)}); "
+        "they were exchanged back before retargeting.",
+        "nothing, if the body turns as it should there; else mark those frames bad (Edit tab).")]
+
+
 def setup_warnings(est: KinematicEstimates, setup: Setup, path: Path | str | None = None) -> list[PlausibilityWarning]:
-    """Every warning of checks (a)-(d) for a clip and its prepared Setup (the studio shows these).
+    """Every warning of checks (a)-(e) for a clip and its prepared Setup (the studio shows these).
     Raises InputError where check_estimates would."""
-    return check_estimates(est, path) + check_ground(setup, est, path)
+    return check_estimates(est, path) + check_ground(setup, est, path) + check_side_swaps(setup, est, path)

@@ -138,17 +138,3 @@ def unswapped(est: KinematicEstimates) -> tuple[KinematicEstimates, np.ndarray]:
     when no frame is swapped."""
     frames = swapped_frames(est)
     return (exchanged(est, frames) if frames.any() else est), frames
-
-
-def describe(frames: np.ndarray) -> str:
-    """The runs of True frames as '41-61, 63, 65-73'."""
-    idx = np.flatnonzero(np.asarray(frames, bool))
-    if idx.size == 0:
-        return ""
-    runs, start = [], idx[0]
-    for a, b in zip(idx[:-1], idx[1:]):
-        if b != a + 1:
-            runs.append((start, a))
-            start = b
-    runs.append((start, idx[-1]))
-    return ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs)

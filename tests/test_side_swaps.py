@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from diffphy_core import metrics, pipeline, side_swaps, skeleton, synth
+from diffphy_core import metrics, pipeline, plausibility, side_swaps, skeleton, synth
 from tests.conftest import shared_data_or_skip
 
 
@@ -48,7 +48,7 @@ def test_planted_runs_are_found_and_undone(clip, convention):
     planted[60] = True  # and a single frame
     swapped = side_swaps.exchanged(est, planted)
     found = side_swaps.swapped_frames(swapped)
-    assert side_swaps.describe(found) == "20-35, 60"
+    assert plausibility.frame_ranges(found) == ((20, 35), (60, 60))
     back, mask = side_swaps.unswapped(swapped)
     assert np.array_equal(mask, planted)
     assert np.array_equal(back.keypoints_2d, est.keypoints_2d)
@@ -88,7 +88,9 @@ def test_prepared_track_of_a_swapped_clip_matches_the_clean_clip(clip):
     b = pipeline.prepare(side_swaps.exchanged(est, planted))
     assert np.array_equal(b.swapped_frames, planted) and not a.swapped_frames.any()
     assert np.abs(b.kin_landmarks_world - a.kin_landmarks_world).max() < 1e-6
-    assert "20 frames (25-44)" in pipeline.swap_line(b) and pipeline.swap_line(a) == ""
+    w = plausibility.check_side_swaps(b, est)
+    assert [(x.check, x.frames) for x in w] == [("side_swap", ((25, 44),))] and "in 20 frames (frames 25-44)" in str(w[0])
+    assert plausibility.check_side_swaps(a, est) == []
 
 
 def test_report_reads_the_2d_as_the_pipeline_did(clip):
@@ -135,5 +137,5 @@ def test_mediapipe_swaps_on_pose2sim_are_found():
         ref = pose2sim.reference_estimates(pts_w, n_views, cams[name], est.fps, est.image_size)
         truth = _closer_when_exchanged(est, ref)
         found = side_swaps.swapped_frames(est)
-        assert (found == truth).mean() >= 0.95, (name, side_swaps.describe(found), side_swaps.describe(truth))
+        assert (found == truth).mean() >= 0.95, (name, plausibility.frame_ranges(found), plausibility.frame_ranges(truth))
         assert found.sum() == 0 if name != "cam02" else found.sum() >= 25

@@ -947,6 +947,28 @@ def test_plausibility_warnings_of_the_clip_are_shown(tmp_path):
         server.stop()
 
 
+def test_frames_with_left_and_right_exchanged_are_named_in_the_warnings(tmp_path):
+    import viser
+
+    from diffphy_core import estimates, side_swaps
+    from diffphy_core.session import Session
+
+    clip = make_clip(tmp_path / "clip")
+    est = estimates.load(clip / "estimates.npz")
+    swapped = np.zeros(est.n_frames, bool)
+    swapped[4:8] = True
+    estimates.save(side_swaps.exchanged(est, swapped), clip / "estimates.npz")
+    session = Session.create(tmp_path / "proj", estimates_path=clip / "estimates.npz", video_path=clip / "video.mp4")
+    server = viser.ViserServer(host="127.0.0.1", port=8486, verbose=False)
+    try:
+        st = studio.Studio(server, session)
+        st.tick()
+        assert [(w.check, w.frames) for w in st.tracks.warnings] == [("side_swap", ((4, 7),))]
+        assert "exchange the body's left and right in 4 frames" in st.panels.warnings.content
+    finally:
+        server.stop()
+
+
 def test_the_project_keeps_its_ground_truth_until_the_inputs_change(tmp_path):
     from diffphy_core.session import Session
 

@@ -92,11 +92,9 @@ def run(args: argparse.Namespace) -> int:
     video_for_ground = args.video if args.ground_from == "auto" else None
     setup = pipeline.prepare(est, body=body, placement=settings.placement, video=video_for_ground)
     print(f"ground: {pipeline.ground_line(setup)}", file=sys.stderr)
-    if swaps := pipeline.swap_line(setup):
-        print(swaps, file=sys.stderr)
     if settings.placement == "keypoints" and (moved := placement.correction_summary(est)):
         print(moved, file=sys.stderr)
-    for w in plausibility.check_ground(setup, est, args.estimates):
+    for w in plausibility.check_ground(setup, est, args.estimates) + plausibility.check_side_swaps(setup, est, args.estimates):
         print(f"warning: {w}", file=sys.stderr)
     bar = TerminalProgress(settings.iterations, settings.basin_steps)
     print(f"{est.n_frames} frames at {est.fps:g} fps; body {setup.body.height_m:.2f} m, {setup.body.mass_kg:.1f} kg; "
