@@ -40,6 +40,18 @@ TINY = dict(window_steps=42, lookahead_s=2 / 30, basin_steps=2, iterations=3, si
             target_lowpass=1)
 
 
+def demo_motion(seconds: float = 3.0):
+    """The demo motion seen by the demo camera: (shape, qpos (T, 71) world, world_from_camera,
+    intrinsics, image size, fps), made by the project's generator."""
+    from diffphy_core import synth
+
+    spec = synth.motion.load_motion()
+    shape = synth.motion.demo_body(spec)
+    qpos = synth.motion.motion_qpos(spec, shape, seconds)
+    Twc, K, size = synth.motion.demo_camera(spec)
+    return shape, qpos, Twc, K, size, spec.fps
+
+
 @pytest.fixture(scope="session")
 def demo_dir(tmp_path_factory) -> Path:
     """A 1 s built-in demo clip (video, estimates, ground truth), made by the project's generator."""

@@ -4,6 +4,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import demo_motion  # pytest puts tests/ on sys.path
 
 from diffphy_core import camera, cli, estimates, pipeline, plausibility, skeleton, synth
 from diffphy_core.errors import InputError
@@ -15,11 +16,7 @@ SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 @pytest.fixture(scope="module")
 def clip():
     """3 s of the demo motion seen by the demo camera, perfect estimates (COCO-17 and ours)."""
-    spec = synth.motion.load_motion()
-    shape = synth.motion.demo_body(spec)
-    qpos = synth.motion.motion_qpos(spec, shape, 3.0)
-    Twc, K, size = synth.motion.demo_camera(spec)
-    return shape, qpos, Twc, K, size, spec.fps
+    return demo_motion(3.0)
 
 
 def _est(clip, convention="diffphy22", noisy=False, seed=0):

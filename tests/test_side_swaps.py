@@ -6,19 +6,16 @@ import dataclasses
 
 import numpy as np
 import pytest
+from conftest import demo_motion, shared_data_or_skip  # pytest puts tests/ on sys.path
 
 from diffphy_core import metrics, pipeline, plausibility, side_swaps, skeleton, synth
-from tests.conftest import shared_data_or_skip
 
 
 @pytest.fixture(scope="module")
 def clip():
     """3 s of the demo motion seen by the demo camera: perfect estimates in our convention and BlazePose's."""
-    spec = synth.motion.load_motion()
-    shape = synth.motion.demo_body(spec)
-    qpos = synth.motion.motion_qpos(spec, shape, 3.0)
-    Twc, K, size = synth.motion.demo_camera(spec)
-    return {c: synth.motion.clean_estimates(shape, qpos, Twc, K, size, spec.fps, c) for c in ("diffphy22", "blazepose33")}, Twc
+    shape, qpos, Twc, K, size, fps = demo_motion(3.0)
+    return {c: synth.motion.clean_estimates(shape, qpos, Twc, K, size, fps, c) for c in ("diffphy22", "blazepose33")}, Twc
 
 
 def _closer_when_exchanged(est, truth) -> np.ndarray:
