@@ -407,7 +407,8 @@ def check_side_swaps(setup: Setup, est: KinematicEstimates, path: Path | str | N
         "side_swap", _path(est, path), "keypoints_2d", ranges,
         f"the estimates exchange the body's left and right in {n} frame{'s' * (n != 1)} ({format_ranges(ranges)}); "
         "they were exchanged back before retargeting.",
-        "nothing, if the body turns as it should there; else mark those frames bad (Edit tab).")]
+        "nothing, if the body turns as it should there; else mark those frames bad (the studio's Edit tab, "
+        "or bad_frames in the estimates file).")]
 
 
 def setup_warnings(est: KinematicEstimates, setup: Setup, path: Path | str | None = None) -> list[PlausibilityWarning]:
