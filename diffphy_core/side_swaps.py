@@ -68,7 +68,7 @@ def transition_costs(est: KinematicEstimates) -> tuple[np.ndarray, np.ndarray]:
     uv = np.asarray(est.keypoints_2d, np.float64)
     j3 = np.asarray(est.joints_3d, np.float64)
     w2 = np.where(np.isfinite(uv).all(-1), conf, 0.0)
-    w3 = np.where(np.isfinite(j3).all(-1), np.maximum(conf, (conf > 0) * 1.0), 0.0)
+    w3 = np.where(np.isfinite(j3).all(-1) & (conf > 0), 1.0, 0.0)  # 3D carries no confidence of its own
     w2[est.bad_mask()] = 0.0
     w3[est.bad_mask()] = 0.0
     frames = np.flatnonzero(((w2 > 0) | (w3 > 0))[:, lateral].sum(1) >= 2)
