@@ -89,6 +89,10 @@ class WindowKernel:
             # the whole target is filtered, not only the searched offset: on noisy input the kinematic
             # rotations jerk too, and a filtered offset left that jerk in the targets (docs/method.md)
             knots = sim.lowpass_knots(quat.log(k_joints) + xk, settings.target_lowpass)
+            # a window after the first goes on from the target its predecessor reached at the join:
+            # a free first knot stepped the targets there (Bandai walk: 3-7x the median change per
+            # step, a jerk of the wrists and head at every join)
+            knots = knots.at[0].set(args.pin_target * args.start_target + (1.0 - args.pin_target) * knots[0])
             u = sim.interpolate_knots(knots, n)
             qp, qv = self.rollout.rollout(q0, v0, u, consts.mx)
             qf = jnp.concatenate([q0[None], qp[n - 1:: n]], 0)
@@ -109,7 +113,7 @@ class WindowKernel:
             if w.smooth:
                 terms["smooth"] = losses.smooth_loss(xk)
             if w.jerk:
-                terms["jerk"] = losses.jerk_loss(lm)
+                terms["jerk"] = losses.jerk_loss(lm, args.prev_landmarks_m, args.prev_weight)
             if w.landmark:
                 lm_kin = body_mod.forward_kinematics(shape, k_pos, k_rot, k_joints)[2]
                 terms["landmark"] = losses.landmark_loss(lm, lm_kin, mask)
@@ -168,6 +172,9 @@ class _Offsets:
     landmark_offsets_m: object
 
 
+#: compiled window kernels (and setups' objectives) kept per process, oldest dropped first: each
+#: holds its XLA programs, and a long-running studio meets few layouts
+KERNEL_CACHE_SIZE = 4
 _KERNELS: list = []
 
 
@@ -182,7 +189,7 @@ def window_kernel(model: mujoco.MjModel, options: SimOptions, setup: Setup, sett
             if consts is not None:
                 return kernel, consts
     kernel = WindowKernel(model, options, settings, plan)
-    while len(_KERNELS) >= 4:
+    while len(_KERNELS) >= KERNEL_CACHE_SIZE:
         _KERNELS.pop(0)
     _KERNELS.append((key, kernel))
     return kernel, kernel.model_constants(model, setup)
@@ -262,7 +269,7 @@ def cached_objective(setup: Setup, settings: Settings, plan: WindowPlan) -> Wind
     key = (setup.body.to_json(), setup.scene.to_json(), tuple(np.asarray(setup.intrinsics).tolist()),
            sim_options(settings, plan), settings.loss_shape(), plan.frames, plan.steps_per_frame)
     if key not in _OBJECTIVES:
-        while len(_OBJECTIVES) >= 4:
+        while len(_OBJECTIVES) >= KERNEL_CACHE_SIZE:
             _OBJECTIVES.pop(next(iter(_OBJECTIVES)))
         _OBJECTIVES[key] = WindowObjective(setup, settings, plan)
     return _OBJECTIVES[key]

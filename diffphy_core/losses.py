@@ -133,13 +133,23 @@ def landmark_loss(landmarks_sim_m: ArrayLike, landmarks_kin_m: ArrayLike, frame_
     return jnp.sum(d2 * w) / jnp.maximum(jnp.sum(w), 1.0)
 
 
-def jerk_loss(landmarks_m: ArrayLike) -> jax.Array:
+def jerk_loss(landmarks_m: ArrayLike, prev_landmarks_m: ArrayLike | None = None, prev_weight: ArrayLike = 0.0,
+              ) -> jax.Array:
     """L_v: mean over frames of sum_k |a_{t+1} - a_t|^2 (m^2), a the second difference per frame of
     the landmarks (F, L, 3): the squared counterpart of the TV metric, so a window can trade a
-    little tracking for a motion that does not shake."""
-    a = landmarks_m[2:] - 2 * landmarks_m[1:-1] + landmarks_m[:-2]
+    little tracking for a motion that does not shake.
+
+    prev_landmarks_m (2, L, 3): the two frames before the first, already simulated; with
+    prev_weight 1 the two jerk terms that reach back into them count too (a window's jerk across
+    its join with its predecessor), with 0 the loss is that of the window's frames alone."""
+    if prev_landmarks_m is None:
+        x, w = landmarks_m, jnp.ones(landmarks_m.shape[0] - 3)
+    else:
+        x = jnp.concatenate([prev_landmarks_m, landmarks_m], 0)
+        w = jnp.concatenate([jnp.full(2, prev_weight), jnp.ones(landmarks_m.shape[0] - 3)])
+    a = x[2:] - 2 * x[1:-1] + x[:-2]
     d = a[1:] - a[:-1]
-    return jnp.mean(jnp.sum(d * d, axis=(-1, -2)))
+    return jnp.sum(w * jnp.sum(d * d, axis=(-1, -2))) / jnp.sum(w)
 
 
 def total_loss(terms: dict[str, jax.Array], w: LossWeights) -> jax.Array:

@@ -131,16 +131,26 @@ def _single(obj: WindowObjective, x, args):
 
 
 def _window_args(setup, plan: WindowPlan, start: int, base_q0, base_v0, free_init: bool,
-                 join_weight: float = 0.0) -> WindowArgs:
+                 join_weight: float = 0.0, start_target: np.ndarray | None = None,
+                 prev_landmarks_m: np.ndarray | None = None) -> WindowArgs:
     """The loss's per-window arguments: initial state (base + offsets where free_init), the
-    window's kinematic poses, 2D keypoints, confidences, good-frame mask, and the weight of the
-    join penalty on the initial-state offsets (1 for a soft join, else 0)."""
+    window's kinematic poses, 2D keypoints, confidences, good-frame mask, the weight of the
+    join penalty on the initial-state offsets (1 for a soft join, else 0) and, where given, the PD
+    target (16, 3) rad the window's first knot is pinned to (its predecessor's at the join) and the
+    simulated landmarks (2, L, 3) m of the two frames before the window, for the jerk term."""
     sl = slice(start, start + plan.frames + 1)
     mask = (~setup.bad_frames[sl]).astype(np.float64)
+    pinned = start_target is not None
+    has_prev = prev_landmarks_m is not None
     return WindowArgs(base_q0=np.asarray(base_q0), base_v0=np.asarray(base_v0),
                       free_init=np.float64(1.0 if free_init else 0.0), kin_q=setup.kin_qpos_frames[sl],
                       keypoints_2d=setup.keypoints_2d[sl], confidence=setup.confidence[sl], mask=mask,
-                      join_weight=np.float64(join_weight))
+                      join_weight=np.float64(join_weight),
+                      start_target=np.asarray(start_target, np.float64) if pinned else np.zeros((skeleton.N_JOINTS, 3)),
+                      pin_target=np.float64(1.0 if pinned else 0.0),
+                      prev_landmarks_m=(np.asarray(prev_landmarks_m, np.float64) if has_prev
+                                        else np.zeros((2, skeleton.N_LANDMARKS, 3))),
+                      prev_weight=np.float64(1.0 if has_prev else 0.0))
 
 
 def run_fingerprint(setup: Setup, settings: Settings, plan: WindowPlan) -> str:
@@ -220,7 +230,9 @@ def _solve_window(obj: WindowObjective, setup, settings: Settings, plan: WindowP
         base_q0, base_v0 = stitch.state_at(start)
     else:
         base_q0, base_v0 = setup.kin_qpos_frames[0], setup.kin_qvel_frames[0]
-    args = _window_args(setup, plan, start, base_q0, base_v0, free, 1.0 if soft else 0.0)
+    args = _window_args(setup, plan, start, base_q0, base_v0, free, 1.0 if soft else 0.0,
+                        stitch.next_target() if wi > 0 else None,
+                        stitch.landmarks_before(setup.body, start) if wi > 0 else None)
     counters = {"basin": 0, "iter": 0}
 
     def on_best(ev):

@@ -22,6 +22,7 @@ if TYPE_CHECKING:
     import jax
     import mujoco
 
+    from .body import BodyShape
     from .sim import SimOptions
     from .window_inputs import WindowPlan
 
@@ -126,6 +127,28 @@ class Stitcher:
     def state_at(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
         """Simulated (qpos (71,), qvel (54,)) at a kept frame: where the next window starts."""
         return self.state_q[frame].copy(), self.state_v[frame].copy()
+
+    def next_target(self) -> np.ndarray | None:
+        """(16, 3) rad: the PD target the kept steps were heading for at the frame after them (the
+        last kept window's knot there), or None before any step is kept. The targets are linear
+        between frames, so with two or more steps a frame the last two steps' targets give it
+        exactly; with one step a frame it is their linear extrapolation."""
+        if not self.step_u or len(self.step_u[-1]) == 0:
+            return None
+        u = self.step_u[-1] if len(self.step_u[-1]) >= 2 else np.concatenate(self.step_u)[-2:]
+        if len(u) < 2:
+            return np.array(u[-1], copy=True)
+        return 2.0 * u[-1] - u[-2]
+
+    def landmarks_before(self, shape: BodyShape, frame: int) -> np.ndarray | None:
+        """(2, L, 3) m: the simulated landmarks of the two kept frames before `frame`, or None when
+        fewer than two frames come before it."""
+        if frame < 2:
+            return None
+        from . import body as body_mod
+        from . import skeleton
+
+        return np.asarray(body_mod.forward_kinematics(shape, *skeleton.split_qpos(self.state_q[frame - 2: frame]))[2])
 
     def preview(self, windows: Iterable[tuple[int, np.ndarray]]) -> np.ndarray:
         """(T, 71) copy of the clip so far with each (start, window frames (F+1, 71)) written over it."""

@@ -36,6 +36,16 @@ class WindowArgs:
     confidence: object  # (F+1, L) in [0, 1]
     mask: object  # (F+1,) 1.0 on good frames, 0.0 on bad ones (excluded from L_i and L_j)
     join_weight: object  # () weight of the soft-join penalty on dq, dv (1.0 for a soft join, else 0.0)
+    # (16, 3) rad: the PD target (rotation vectors) the predecessor left the joints at the window's
+    # first frame; with pin_target 1.0 the window's first knot is that target, so the targets run on
+    # without a step at the join (0.0: the first window, and the windows searched together)
+    start_target: object
+    pin_target: object  # () 1.0 or 0.0
+    # (2, L, 3) m: the simulated landmarks of the two frames before the window's first, which the
+    # jerk term L_v reads where prev_weight is 1.0 (a window after the first in sequential mode), so
+    # the motion's jerk across a join costs as it does inside a window (0.0: zeros, unread)
+    prev_landmarks_m: object
+    prev_weight: object  # () 1.0 or 0.0
 
     @staticmethod
     def stack(windows: list[WindowArgs]) -> WindowArgs:

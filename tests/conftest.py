@@ -21,6 +21,12 @@ import jax  # noqa: E402
 from diffphy_core import jax_setup  # noqa: E402
 
 jax_setup.PERSISTENT_CACHE = False  # also when a test calls the CLI in this process
+
+from diffphy_core import kernel  # noqa: E402
+
+#: every window layout the suite compiles stays compiled: with the studio's 4 the files' layouts
+#: pushed each other out, and a later test compiled its layout again (a minute each, 2-core CPU)
+kernel.KERNEL_CACHE_SIZE = 32
 jax.config.update("jax_enable_x64", True)
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"

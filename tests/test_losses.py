@@ -67,3 +67,22 @@ def test_root_velocity_loss_compares_frame_differences_not_instants():
     np.testing.assert_allclose(got, 2 * 0.25 ** 2 / 5, rtol=1e-12)
     # the same track shifted in space has no velocity error
     assert float(losses.root_velocity_loss(jnp.asarray(sim + 0.3), jnp.asarray(sim), 0.1)) < 1e-28
+
+
+def test_jerk_loss_hand_case_and_across_a_join():
+    # one landmark moving as t^3 along x (m): third differences of t^3 are 6 at every frame
+    t = np.arange(7.0)
+    x = np.zeros((7, 1, 3))
+    x[:, 0, 0] = t ** 3
+    assert np.isclose(float(losses.jerk_loss(jnp.asarray(x))), 36.0)
+    # a jerk at the join only (a window starting at frame 2, the motion bending there): seen only
+    # with the two frames before it
+    y = np.zeros((7, 1, 3))
+    y[2:, 0, 0] = np.arange(5.0)  # still until frame 2, then 1 m per frame: a = 1 at frame 2
+    window, before = jnp.asarray(y[2:]), jnp.asarray(y[:2])
+    assert float(losses.jerk_loss(window)) == 0.0  # inside the window the motion is a ramp
+    assert float(losses.jerk_loss(window, before, 0.0)) == 0.0
+    # with the two frames before: terms (a2 - a1)^2 = 1 and (a3 - a2)^2 = 1, then two zeros
+    assert np.isclose(float(losses.jerk_loss(window, before, 1.0)), 2.0 / 4.0)
+    # and it is the whole clip's loss, cut anywhere
+    assert np.isclose(float(losses.jerk_loss(window, before, 1.0)), float(losses.jerk_loss(jnp.asarray(y))))

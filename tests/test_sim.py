@@ -186,12 +186,19 @@ def stock_rollout_loss(standing):
     return jax.jit(lambda uu: _rollout_loss(stock, jnp.asarray(q0), uu))
 
 
-@pytest.mark.parametrize("speed,rtol", [(dict(remat_every=7), 1e-4), (LEAN, 3e-2), (SELECT, 1e-4),
-                                        (dict(solver_gradient="unrolled"), 1e-4)],
-                         ids=["remat_blocks", "lean", "select", "unrolled"])
+#: checkpoint blocks of 7 steps, the branch-free solver loops and reverse mode back through the
+#: solver's trips, in one program: with the implicit gradient (the default) reverse mode never enters
+#: the loops, so only the unrolled one differentiates through "select"; one compile instead of three
+#: (each was 70-100 s of the suite on the 2-core CPU)
+BLOCKS_SELECT_UNROLLED = dict(remat_every=7, solver_gradient="unrolled", **SELECT)
+
+
+@pytest.mark.parametrize("speed,rtol", [(BLOCKS_SELECT_UNROLLED, 1e-4), (LEAN, 3e-2)],
+                         ids=["blocks_select_unrolled", "lean"])
 def test_speed_options_gradient_matches_float64_finite_differences(standing, stock_rollout_loss, speed, rtol):
     """Directional derivative of a 42-step rollout loss (feet on the ground) along a PD-target
-    direction: autodiff with the speed options vs central differences of the stock float64 rollout."""
+    direction: autodiff with the speed options vs central differences of the stock float64 rollout
+    (the stock gradient itself: test_gradient_matches_finite_differences)."""
     import dataclasses
 
     b, scene, opts, model, q0 = standing
