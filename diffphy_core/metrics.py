@@ -330,13 +330,9 @@ def report(result: ReconstructionResult, estimates: KinematicEstimates | None = 
     side_swaps) are exchanged the same way before the 2D errors. The physics row
     also has continuity_max_mm (over the stored steps) and fell (over the simulated frames).
     """
-    swapped = (result.settings or {}).get("swapped_frames") or []
-    if estimates is not None and len(swapped):
-        from .side_swaps import exchanged
+    from .side_swaps import as_read
 
-        mask = np.zeros(estimates.n_frames, bool)
-        mask[np.asarray(swapped, np.int64)[np.asarray(swapped) < estimates.n_frames]] = True
-        estimates = exchanged(estimates, mask)  # the keypoints as the reconstruction read them
+    estimates = as_read(estimates, (result.settings or {}).get("swapped_frames"))
     common = dict(scene=result.scene, estimates=estimates, reference=reference, bad_frames=result.bad_frames)
     phys = track_metrics(result.body, result.qpos_frames, result.landmarks_world, **common)
     done = int((result.settings or {}).get("frames_done") or result.n_frames)

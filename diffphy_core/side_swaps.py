@@ -133,6 +133,20 @@ def exchanged(est: KinematicEstimates, frames: np.ndarray) -> KinematicEstimates
                                joints_3d=swap(est.joints_3d))
 
 
+def as_read(est: KinematicEstimates | None, frames) -> KinematicEstimates | None:
+    """est as the reconstruction read it: exchanged in `frames` (frame indices, or (T,) bool; indices
+    past est's end are ignored), the frames `unswapped` found. est itself when none (or est is None),
+    so the 2D error of both rows is against the keypoints the body was fitted to."""
+    if est is None:
+        return None
+    frames = np.asarray(frames if frames is not None else [])
+    if frames.dtype != bool:
+        idx = frames.astype(np.int64)
+        frames = np.zeros(est.n_frames, bool)
+        frames[idx[(idx >= 0) & (idx < est.n_frames)]] = True
+    return exchanged(est, frames[: est.n_frames]) if frames.any() else est
+
+
 def unswapped(est: KinematicEstimates) -> tuple[KinematicEstimates, np.ndarray]:
     """(est with its swapped frames exchanged back, those frames (T,) bool); est itself, unchanged,
     when no frame is swapped."""

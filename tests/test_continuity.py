@@ -34,10 +34,11 @@ def test_a_default_run_has_no_jump_at_any_step(default_join_result, demo_estimat
 
 
 def test_pd_targets_run_on_through_every_join(default_join_result):
-    """The targets are linear between frames, so inside a frame their second difference over steps
-    is 0; at a join the next window's first knot is where its predecessor's targets were heading,
-    so the second difference is 0 there too (a free first knot stepped them: 3-7x the median change
-    per step on Bandai walk)."""
+    """The targets are linear between frames, so their second difference over steps is 0 up to
+    and including each frame's knot step k n (it bends at k n + 1); at a join the next window's
+    first knot is where its predecessor's targets were heading, so the second difference at the
+    join's step is 0 too (a free first knot stepped them: 3-7x the median change per step on
+    Bandai walk)."""
     res = default_join_result
     n = res.settings["steps_per_frame"]
     u = res.pd_targets_steps
@@ -45,9 +46,8 @@ def test_pd_targets_run_on_through_every_join(default_join_result):
     assert joins and n >= 2
     for s in joins:
         assert np.abs(u[s] - 2 * u[s - 1] + u[s - 2]).max() < 1e-9, s
-    # the check can fail: at frame boundaries inside the windows the targets do bend
-    bends = [np.abs(u[k * n] - 2 * u[k * n - 1] + u[k * n - 2]).max() for k in range(1, len(u) // n)
-             if k * n not in joins]
+    # the check can fail: one step after a frame's knot the targets do bend
+    bends = [np.abs(u[k * n + 1] - 2 * u[k * n] + u[k * n - 1]).max() for k in range(1, len(u) // n)]
     assert max(bends) > 1e-4
 
 

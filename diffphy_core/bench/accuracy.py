@@ -114,10 +114,9 @@ def reconstruct_and_score(est: KinematicEstimates, settings: Settings, estimates
     t0 = time.perf_counter()
     setup = pipeline.prepare(est, placement=settings.placement, video=video)
     if kinematics_only:
-        if estimates_2d is not None and np.any(setup.swapped_frames):
-            from ..side_swaps import exchanged
+        from ..side_swaps import as_read
 
-            estimates_2d = exchanged(estimates_2d, setup.swapped_frames)  # as metrics.report reads them
+        estimates_2d = as_read(estimates_2d, setup.swapped_frames)  # as metrics.report reads them
         rep = {"kinematics": metrics.track_metrics(setup.body, setup.kin_qpos_frames, setup.kin_landmarks_world,
                                                    setup.scene, estimates_2d, reference, setup.bad_frames),
                "physics": None, "ground_from": setup.ground_from,
