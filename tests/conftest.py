@@ -24,8 +24,9 @@ jax_setup.PERSISTENT_CACHE = False  # also when a test calls the CLI in this pro
 
 from diffphy_core import kernel  # noqa: E402
 
-#: every window layout the suite compiles stays compiled: with the studio's 4 the files' layouts
-#: pushed each other out, and a later test compiled its layout again (a minute each, 2-core CPU)
+#: every window layout the suite compiles stays compiled (7 in one run): with the studio's 4 the
+#: files' layouts pushed each other out, and a later file compiled its layout again (a minute each
+#: on the 2-core CPU; the NaN-rollout test's 100 s and the resume test's 95 s were such recompiles)
 kernel.KERNEL_CACHE_SIZE = 32
 jax.config.update("jax_enable_x64", True)
 
