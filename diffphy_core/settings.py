@@ -146,6 +146,13 @@ class Settings:
 #:   One run each, clean CMU walk / Bandai walk / Bandai run: MPJPE-G 25.4 / 26.7 / 20.9 -> 16.2 /
 #:   12.1 / 16.0 mm, TV 0.234 / 0.340 / 0.396 -> 0.175 / 0.147 / 0.302 (at kp dt^2 / armature 0.5,
 #:   the first try; 0.25 kept, docs/method.md); Pose2Sim cam01 189.4 -> 134.9 mm.
+#: - not a setting either: a later window's first PD-target knot is its predecessor's target at the
+#:   join, and L_v reads the two frames before the window (docs/method.md, Optimisation): the
+#:   torque steps at the joins went from 46-104 N m (median) to 5-9, as inside the windows. One run
+#:   each, clean CMU walk / Bandai walk / Bandai run: MPJPE-G 19.2 / 11.5 / 19.5 -> 19.1 / 12.9 /
+#:   20.5 mm, TV 0.179 / 0.142 / 0.298 -> 0.163 / 0.143 / 0.297 (README, Accuracy). With it, w_jerk
+#:   30 / 100 on Bandai walk: 12.2 / 16.8 mm, TV 0.127 / 0.110 (w_jerk 10: 12.9, 0.143; the
+#:   kinematics' 0.105); not taken, measured on that clip alone.
 PRESETS: dict[str, Settings] = {
     "paper": Settings(),
     "fast": Settings(window_steps=101, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0,
