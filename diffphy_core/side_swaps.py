@@ -133,7 +133,7 @@ def exchanged(est: KinematicEstimates, frames: np.ndarray) -> KinematicEstimates
                                joints_3d=swap(est.joints_3d))
 
 
-def as_read(est: KinematicEstimates | None, frames) -> KinematicEstimates | None:
+def as_read(est: KinematicEstimates | None, frames: np.ndarray | list[int] | None) -> KinematicEstimates | None:
     """est as the reconstruction read it: exchanged in `frames` (frame indices, or (T,) bool; indices
     past est's end are ignored), the frames `unswapped` found. est itself when none (or est is None),
     so the 2D error of both rows is against the keypoints the body was fitted to."""
