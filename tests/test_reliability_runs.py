@@ -5,7 +5,7 @@ steps, 2 windows of 5 frames, one BFGS iteration) so one run takes seconds after
 - Faults: the compiled objective is wrapped so chosen evaluations return NaN/inf (loss, gradient
   and the rollout itself). No NaN may reach the streamed motion, the result, the project folder or
   an export; a run whose every evaluation is NaN stops with a message and loses nothing.
-- Memory: 20 reconstructions in one studio; after warm-up the process RSS, the Python heap and the
+- Memory: 12 reconstructions in one studio; after warm-up the process RSS, the Python heap and the
   number of live results, tracks, threads and cached objectives stay flat.
 
 Both share one compile (same body, scene and settings): run them in one pytest process.
@@ -253,23 +253,25 @@ def _live(cls) -> int:
     return sum(1 for o in gc.get_objects() if type(o) is cls)
 
 
-#: bounds for the 17 runs after warm-up (why: see the test's docstring)
+#: bounds for the 9 runs after warm-up (why: see the test's docstring)
+N_RUNS = 12
 RSS_GROWTH_MB = 40.0
-HEAP_GROWTH_MB = 0.2
+HEAP_GROWTH_MB = 0.1
 
 
-def test_memory_stays_flat_over_20_reconstructions(studio):
-    """20 runs, 3 of them warm-up (the first compiles; the allocator's pools and the caches of
-    metrics, viser and NumPy fill in the next ones). Over the other 17:
+def test_memory_stays_flat_over_12_reconstructions(studio):
+    """12 runs, 3 of them warm-up (the first compiles; the allocator's pools and the caches of
+    metrics, viser and NumPy fill in the next ones). Over the other 9:
 
     - process RSS grows < 40 MB. One recompiled objective (a cache that misses every run) costs
       far more than that (the first run's RSS jump, printed), so does keeping the XLA buffers of each
       run; 40 MB leaves room for allocator noise (0.1 MB over 5 runs when this was written).
-    - the traced Python + NumPy heap grows < 0.2 MB from run 5 to run 20 (tracing starts at run 4:
+    - the traced Python + NumPy heap grows < 0.1 MB from run 5 to run 12 (tracing starts at run 4:
       what was allocated before it and freed later is not subtracted, so run 4 is no baseline).
-      Measured without a leak: 0.03 MB. Keeping every result (0.09 MB each, printed) would add
-      1.4 MB; keeping every streamed motion (4.5 kB, 6 per run) 0.4 MB: a spy that did the latter
-      grew it by 0.48 MB when this was written.
+      Measured without a leak: 0.03 MB over runs 5-20. Keeping every result (0.09 MB each,
+      printed) would add 0.6 MB over runs 5-12; keeping every streamed motion (4.5 kB, 6 per run)
+      0.2 MB: a spy that did the latter grew it by 0.48 MB over runs 5-20. (20 runs took 118 s of
+      the suite's 1617 s on a cold cache, over its 25 minutes.)
     - at most 2 live ReconstructionResults (the one shown, the previous one being replaced),
       no objective compiled after the first run (the cache holds what earlier tests in this process
       compiled too), 1 session listener, no leftover worker threads.
@@ -281,7 +283,7 @@ def test_memory_stays_flat_over_20_reconstructions(studio):
     gc.collect()
     rss0 = _rss_mb()
     rss, heap, times = [], [], []
-    for i in range(20):
+    for i in range(N_RUNS):
         if i == 3:
             gc.collect()
             tracemalloc.start()
@@ -299,9 +301,9 @@ def test_memory_stays_flat_over_20_reconstructions(studio):
     result_mb = sum(np.asarray(getattr(res, k)).nbytes for k in (
         "qpos_frames", "qpos_steps", "qvel_steps", "landmarks_world", "kin_landmarks_world", "kin_qpos_frames",
         "joint_torques_nm", "contact_force_n", "contact_cop_m")) / 1e6
-    print(f"\nmemory over 20 studio reconstructions: RSS before {rss0:.0f} MB, after run 1 {rss[0]:.0f} MB, "
-          f"after run 3 {rss[2]:.1f} MB, after run 20 {rss[-1]:.1f} MB (growth {rss[-1] - rss[2]:+.1f} MB); "
-          f"traced heap after run 5 {heap[4]:.2f} MB, after run 20 {heap[-1]:.2f} MB "
+    print(f"\nmemory over {N_RUNS} studio reconstructions: RSS before {rss0:.0f} MB, after run 1 {rss[0]:.0f} MB, "
+          f"after run 3 {rss[2]:.1f} MB, after run {N_RUNS} {rss[-1]:.1f} MB (growth {rss[-1] - rss[2]:+.1f} MB); "
+          f"traced heap after run 5 {heap[4]:.2f} MB, after run {N_RUNS} {heap[-1]:.2f} MB "
           f"(growth {heap[-1] - heap[4]:+.3f} MB); one result {result_mb:.3f} MB; "
           f"run times {np.round(times, 1).tolist()} s")
     assert rss[-1] - rss[2] < RSS_GROWTH_MB, rss
