@@ -152,7 +152,9 @@ class Settings:
 #:   each, clean CMU walk / Bandai walk / Bandai run: MPJPE-G 19.2 / 11.5 / 19.5 -> 19.1 / 12.9 /
 #:   20.5 mm, TV 0.179 / 0.142 / 0.298 -> 0.163 / 0.143 / 0.297 (README, Accuracy). With it, w_jerk
 #:   30 / 100 on Bandai walk: 12.2 / 16.8 mm, TV 0.127 / 0.110 (w_jerk 10: 12.9, 0.143; the
-#:   kinematics' 0.105); not taken, measured on that clip alone.
+#:   kinematics' 0.105). w_jerk 30 on every row of the table (session 18): lower MPJPE-G and TV on
+#:   all seven mocap rows (Bandai run's TV 0.297 -> 0.275, under the kinematics' 0.293), but Pose2Sim
+#:   cam02 / cam04 138.7 / 146.7 -> 182.3 / 228.1 mm (cam04's body drifted 0.56 m off): not taken.
 PRESETS: dict[str, Settings] = {
     "paper": Settings(),
     "fast": Settings(window_steps=101, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0,
