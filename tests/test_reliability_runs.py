@@ -253,8 +253,9 @@ def _live(cls) -> int:
     return sum(1 for o in gc.get_objects() if type(o) is cls)
 
 
-#: bounds for the 9 runs after warm-up (why: see the test's docstring)
+#: studio runs of the memory test: 3 of warm-up, 9 measured
 N_RUNS = 12
+#: bounds for the 9 runs after warm-up (why: see the test's docstring)
 RSS_GROWTH_MB = 40.0
 HEAP_GROWTH_MB = 0.1
 
