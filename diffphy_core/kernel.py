@@ -60,6 +60,7 @@ class WindowKernel:
         self.n_knot, self.n_vars = layout.n_knot, layout.n_vars
         limits = jnp.asarray(skeleton.joint_limits_array())
         w = settings.weights()
+        frame_dt = n * plan.dt_s  # s between frames
 
         def window_loss(x, args: WindowArgs, consts: ModelConstants):
             base_q0, base_v0, kin_q, mask = args.base_q0, args.base_v0, args.kin_q, args.mask
@@ -109,16 +110,16 @@ class WindowKernel:
                 "limit": losses.limit_loss(jq, limits),
             }
             if w.slide:
-                terms["slide"] = losses.slide_loss(foot_points(bpos, bquat))
+                terms["slide"] = losses.slide_loss(foot_points(bpos, bquat), frame_dt)
             if w.smooth:
-                terms["smooth"] = losses.smooth_loss(xk)
+                terms["smooth"] = losses.smooth_loss(xk, frame_dt)
             if w.jerk:
-                terms["jerk"] = losses.jerk_loss(lm, args.prev_landmarks_m, args.prev_weight)
+                terms["jerk"] = losses.jerk_loss(lm, args.prev_landmarks_m, args.prev_weight, frame_dt)
             if w.landmark:
                 lm_kin = body_mod.forward_kinematics(shape, k_pos, k_rot, k_joints)[2]
                 terms["landmark"] = losses.landmark_loss(lm, lm_kin, mask)
             if w.root_vel:
-                terms["root_vel"] = losses.root_velocity_loss(s_pos, k_pos, n * plan.dt_s)
+                terms["root_vel"] = losses.root_velocity_loss(s_pos, k_pos, frame_dt)
             q_before = jnp.concatenate([q0[None], qp[:-1]], 0)
             v_before = jnp.concatenate([v0[None], qv[:-1]], 0)
             # soft join: moving the initial state off the predecessor's costs (0 in the first window)

@@ -73,22 +73,46 @@ SLIDE_BAND_M = 0.005
 SLIDE_SOFTNESS_M = 0.002
 
 
-def slide_loss(foot_points_m: ArrayLike) -> jax.Array:
+#: frame time (s) at which the difference terms (L_s, L_a, L_v) are stated: their weights were
+#: measured on 30 fps clips. At another rate each term is rescaled to the differences the same
+#: motion would have at this one, so a weight means the same at 60 fps (see rate_scale)
+REFERENCE_FRAME_DT_S = 1.0 / 30.0
+
+
+def rate_scale(frame_dt_s: float, order: int) -> float:
+    """(REFERENCE_FRAME_DT_S / frame_dt_s)^(2 order): what turns a mean of squared order-th
+    differences per frame at frame_dt_s (s) into those of the same smooth motion at the reference
+    rate (a k-th difference scales as dt^k). 1.0 exactly at the reference rate: the ratio is
+    rounded to 9 digits, so a frame of whole simulation steps (7 x 1/210 s) changes nothing there.
+    Before session 19 the terms were per frame at any rate, so at 60 fps L_s weighed 4 times, L_a
+    16 times and L_v 64 times less than at 30 fps for the same motion."""
+    ratio = round(REFERENCE_FRAME_DT_S / float(frame_dt_s), 9)
+    return ratio ** (2 * order)
+
+
+def _at_reference_rate(value: jax.Array, frame_dt_s: float | None, order: int) -> jax.Array:
+    scale = 1.0 if frame_dt_s is None else rate_scale(frame_dt_s, order)
+    return value if scale == 1.0 else value * scale
+
+
+def slide_loss(foot_points_m: ArrayLike, frame_dt_s: float | None = None) -> jax.Array:
     """L_s: mean over frame pairs of sum_p c_t c_{t+1} |Δxy_p|^2 (m^2) for foot points (F, P, 3)
     (world, z up, ground z = 0), c = logistic((SLIDE_BAND_M - z) / SLIDE_SOFTNESS_M) a soft
     "touching the ground" weight. The paper's foot skate counts feet in contact in both frames that
     move >= 2 cm; this is its smooth counterpart: its gradient slows a foot on the floor and lifts
-    one skimming it."""
+    one skimming it. frame_dt_s (s): the frames' spacing, the steps restated at the reference rate
+    (rate_scale; None = as given)."""
     c = jax.nn.sigmoid((SLIDE_BAND_M - foot_points_m[..., 2]) / SLIDE_SOFTNESS_M)
     d = foot_points_m[1:, :, :2] - foot_points_m[:-1, :, :2]
-    return jnp.mean(jnp.sum(c[1:] * c[:-1] * jnp.sum(d * d, -1), -1))
+    return _at_reference_rate(jnp.mean(jnp.sum(c[1:] * c[:-1] * jnp.sum(d * d, -1), -1)), frame_dt_s, 1)
 
 
-def smooth_loss(knot_offsets_rad: ArrayLike) -> jax.Array:
+def smooth_loss(knot_offsets_rad: ArrayLike, frame_dt_s: float | None = None) -> jax.Array:
     """L_a: mean over inner frames of |x_{t+1} - 2 x_t + x_{t-1}|^2 (rad^2) of the PD-target offsets
-    (F+1, 16, 3): targets that jump from frame to frame make the stiff PD jerk."""
+    (F+1, 16, 3): targets that jump from frame to frame make the stiff PD jerk. frame_dt_s (s):
+    as in slide_loss."""
     a = knot_offsets_rad[2:] - 2 * knot_offsets_rad[1:-1] + knot_offsets_rad[:-2]
-    return jnp.mean(jnp.sum(a * a, axis=(-1, -2)))
+    return _at_reference_rate(jnp.mean(jnp.sum(a * a, axis=(-1, -2))), frame_dt_s, 2)
 
 
 #: half the span (s) of the central differences that give a root velocity (L_rv): 2 frames at
@@ -134,14 +158,15 @@ def landmark_loss(landmarks_sim_m: ArrayLike, landmarks_kin_m: ArrayLike, frame_
 
 
 def jerk_loss(landmarks_m: ArrayLike, prev_landmarks_m: ArrayLike | None = None, prev_weight: ArrayLike = 0.0,
-              ) -> jax.Array:
+              frame_dt_s: float | None = None) -> jax.Array:
     """L_v: mean over frames of sum_k |a_{t+1} - a_t|^2 (m^2), a the second difference per frame of
     the landmarks (F, L, 3): the squared counterpart of the TV metric, so a window can trade a
     little tracking for a motion that does not shake.
 
     prev_landmarks_m (2, L, 3): the two frames before the first, already simulated; with
     prev_weight 1 the two jerk terms that reach back into them count too (a window's jerk across
-    its join with its predecessor), with 0 the loss is that of the window's frames alone."""
+    its join with its predecessor), with 0 the loss is that of the window's frames alone.
+    frame_dt_s (s): as in slide_loss."""
     if prev_landmarks_m is None:
         x, w = landmarks_m, jnp.ones(landmarks_m.shape[0] - 3)
     else:
@@ -149,7 +174,7 @@ def jerk_loss(landmarks_m: ArrayLike, prev_landmarks_m: ArrayLike | None = None,
         w = jnp.concatenate([jnp.full(2, prev_weight), jnp.ones(landmarks_m.shape[0] - 3)])
     a = x[2:] - 2 * x[1:-1] + x[:-2]
     d = a[1:] - a[:-1]
-    return jnp.sum(w * jnp.sum(d * d, axis=(-1, -2))) / jnp.sum(w)
+    return _at_reference_rate(jnp.sum(w * jnp.sum(d * d, axis=(-1, -2))) / jnp.sum(w), frame_dt_s, 3)
 
 
 def total_loss(terms: dict[str, jax.Array], w: LossWeights) -> jax.Array:

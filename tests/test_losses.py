@@ -86,3 +86,30 @@ def test_jerk_loss_hand_case_and_across_a_join():
     assert np.isclose(float(losses.jerk_loss(window, before, 1.0)), 2.0 / 4.0)
     # and it is the whole clip's loss, cut anywhere
     assert np.isclose(float(losses.jerk_loss(window, before, 1.0)), float(losses.jerk_loss(jnp.asarray(y))))
+
+
+def test_difference_terms_mean_the_same_at_any_frame_rate():
+    """One smooth motion sampled at 30 and at 60 fps: L_v (a cubic, constant third differences),
+    L_a (a quadratic, constant second differences) and L_s (a foot on the floor sliding at a
+    constant speed) are equal at both rates once given the frame spacing, by hand: 36 dt^6,
+    4 dt^4 and v^2 dt^2 with dt = 1/30 s; at 30 fps (7 steps of 1/210 s) they are bit for bit the
+    per-frame values."""
+    ref = 1.0 / 30.0
+    for fps in (30.0, 60.0, 25.0):
+        dt = 7 * (1.0 / (7 * fps))  # a frame of whole simulation steps, as the window plan makes it
+        t = np.arange(12) * dt
+        x = np.zeros((12, 1, 3))
+        x[:, 0, 0] = t ** 3  # m
+        np.testing.assert_allclose(float(losses.jerk_loss(jnp.asarray(x), frame_dt_s=dt)), 36 * ref ** 6, rtol=1e-6)
+        knots = np.zeros((12, 16, 3))
+        knots[:, 0, 0] = t ** 2  # rad
+        np.testing.assert_allclose(float(losses.smooth_loss(jnp.asarray(knots), frame_dt_s=dt)), 4 * ref ** 4, rtol=1e-6)
+        feet = np.zeros((12, 1, 3))  # one foot point on the floor (z = 0), 0.5 m/s along x
+        feet[:, 0, 0] = 0.5 * t
+        c = 1.0 / (1.0 + np.exp(-losses.SLIDE_BAND_M / losses.SLIDE_SOFTNESS_M))  # its contact weight at z = 0
+        np.testing.assert_allclose(float(losses.slide_loss(jnp.asarray(feet), frame_dt_s=dt)),
+                                   c * c * (0.5 * ref) ** 2, rtol=1e-6)
+        if fps == 30.0:
+            assert float(losses.jerk_loss(jnp.asarray(x), frame_dt_s=dt)) == float(losses.jerk_loss(jnp.asarray(x)))
+            assert float(losses.slide_loss(jnp.asarray(feet), frame_dt_s=dt)) == float(losses.slide_loss(jnp.asarray(feet)))
+    assert losses.rate_scale(1.0 / 60.0, 3) == 64.0 and losses.rate_scale(7 * (1.0 / 210.0), 2) == 1.0

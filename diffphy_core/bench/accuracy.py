@@ -1,6 +1,6 @@
 """`diffphy bench accuracy --mocap FILE.bvh --protocol clean|noisy ...`: accuracy on motion capture.
 
-The mocap's landmarks, resampled to VIDEO_FPS, are seen by a virtual static camera
+The mocap's landmarks, resampled to VIDEO_FPS (or `--fps`), are seen by a virtual static camera
 (importers.bvh.mocap_to_estimates): that gives clean 3D (camera frame) and 2D estimates. Protocol
 `clean` reconstructs from them directly (the paper's "mocap as input" experiment); `noisy` first
 corrupts them with the error model synth.error_model.corrupt (seeded). Either way the clean estimates are the
@@ -174,13 +174,17 @@ def resample_landmarks(landmarks: np.ndarray, fps: float, start_s: float, second
     return landmarks[i0] * (1 - u) + landmarks[i0 + 1] * u
 
 
-def mocap_estimates(path: Path | str, start_s: float, seconds: float) -> tuple[KinematicEstimates, np.ndarray]:
-    """(clean estimates in the virtual camera, its world_from_camera) of a BVH clip at VIDEO_FPS."""
+def mocap_estimates(path: Path | str, start_s: float, seconds: float, fps: float = VIDEO_FPS,
+                    ) -> tuple[KinematicEstimates, np.ndarray]:
+    """(clean estimates in the virtual camera, its world_from_camera) of a BVH clip at fps (Hz)."""
     bvh = _require("diffphy_core.importers.bvh", "the accuracy benchmark")
     motion = bvh.load_bvh(path)
-    lm, fps = bvh.bvh_landmarks_world(motion)
-    lm30 = resample_landmarks(np.asarray(lm, np.float64), float(fps), start_s, seconds)
-    est, world_from_camera = bvh.mocap_to_estimates(lm30, VIDEO_FPS)
+    lm, mocap_fps = bvh.bvh_landmarks_world(motion)
+    if not (np.isfinite(fps) and fps > 0):
+        raise InputError("<command line>", f"--fps {fps} is not a frame rate.", "give a positive number of frames per second.",
+                         "fps")
+    lm_out = resample_landmarks(np.asarray(lm, np.float64), float(mocap_fps), start_s, seconds, out_fps=fps)
+    est, world_from_camera = bvh.mocap_to_estimates(lm_out, fps)
     return est, np.asarray(world_from_camera, np.float64)
 
 
@@ -191,25 +195,25 @@ def corrupt(clean: KinematicEstimates, seed: int, world_from_camera: np.ndarray)
                                world_from_camera=world_from_camera)
 
 
-def make_inputs(mocap: Path, protocol: str, seconds: float, start_s: float, seed: int,
+def make_inputs(mocap: Path, protocol: str, seconds: float, start_s: float, seed: int, fps: float = VIDEO_FPS,
                 ) -> tuple[KinematicEstimates, KinematicEstimates, np.ndarray]:
     """(input estimates, clean reference estimates, the mocap's world_from_camera) of a protocol."""
     if protocol not in ("clean", "noisy"):
         raise InputError("<command line>", f"unknown protocol {protocol!r}.", "use clean or noisy.", "protocol")
-    clean, world_from_camera = mocap_estimates(mocap, start_s, seconds)
+    clean, world_from_camera = mocap_estimates(mocap, start_s, seconds, fps)
     est = clean if protocol == "clean" else corrupt(clean, seed, world_from_camera)
     return est, clean, world_from_camera
 
 
 def run_accuracy(mocap: Path, protocol: str, seconds: float, start_s: float, settings: Settings, quiet: bool = False,
-                 kinematics_only: bool = False, result_path: Path | str | None = None) -> dict:
+                 kinematics_only: bool = False, result_path: Path | str | None = None, fps: float = VIDEO_FPS) -> dict:
     t0 = time.perf_counter()
-    est, clean, world_from_camera = make_inputs(mocap, protocol, seconds, start_s, settings.seed)
+    est, clean, world_from_camera = make_inputs(mocap, protocol, seconds, start_s, settings.seed, fps)
     rep, scene, rec_s = reconstruct_and_score(est, settings, clean, clean, quiet, kinematics_only, result_path)
     true_up = ground.up_in_camera(world_from_camera)  # the mocap's z axis in the camera frame
     return {
         "benchmark": "accuracy", "protocol": protocol, "mocap": Path(mocap).name, "start_s": start_s,
-        "seconds": seconds, "fps": VIDEO_FPS, "frames": clean.n_frames,
+        "seconds": seconds, "fps": fps, "frames": clean.n_frames,
         "settings": dataclasses.asdict(settings),
         "input": metrics.estimates_metrics(est, clean),
         **rep,
@@ -228,6 +232,9 @@ def register(bsub: argparse._SubParsersAction) -> None:
     p.add_argument("--start-s", type=float, default=1.0,
                    help="start of the clip in the mocap (s); the default skips the first second, where CMU files "
                         "often hold a glitch (cmu_02_01: the feet jump 6 cm between frames 0 and 1)")
+    p.add_argument("--fps", type=float, default=VIDEO_FPS,
+                   help=f"frame rate (Hz) the mocap is resampled to and filmed at (default {VIDEO_FPS:g}); the same "
+                        "clip at two rates shows whether a reconstruction depends on the frame rate")
     add_settings_args(p)
     p.set_defaults(func=run)
 
@@ -235,7 +242,7 @@ def register(bsub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     settings = make_settings(args)
     out = run_accuracy(args.mocap, args.protocol, args.seconds, args.start_s, settings, args.quiet,
-                       args.kinematics_only, args.result)
+                       args.kinematics_only, args.result, args.fps)
     write_and_print(out, args.json,
                     f"accuracy: {out['mocap']} {out['protocol']}, {out['frames']} frames @ {out['fps']:g} fps, "
                     f"ground {out['ground_angle_deg']:.2f} deg off, {out['wall_s']:.0f} s on {out['machine']}")
