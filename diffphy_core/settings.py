@@ -155,6 +155,12 @@ class Settings:
 #:   kinematics' 0.105). w_jerk 30 on every row of the table (session 18): lower MPJPE-G and TV on
 #:   all seven mocap rows (Bandai run's TV 0.297 -> 0.275, under the kinematics' 0.293), but Pose2Sim
 #:   cam02 / cam04 138.7 / 146.7 -> 182.3 / 228.1 mm (cam04's body drifted 0.56 m off): not taken.
+#: - not a setting: w_slide, w_smooth and w_jerk mean the same at any frame rate (their terms are
+#:   stated at 30 fps, losses.rate_scale; at 60 fps they had counted 4, 16 and 64 times less). 30 fps
+#:   runs are unchanged; Pose2Sim (60 fps) cam01-04 foot skate 1.0 / 3.0 / 4.0 / 5.1 -> 3.0 / 1.0 /
+#:   0.0 / 3.0 %, MPJPE-G 136.3 / 138.7 / 139.0 / 146.7 -> 136.6 / 138.9 / 143.6 / 144.7 mm; held
+#:   out, 4 s of Bandai walk at 60 fps (bench accuracy --fps 60): 13.9 -> 13.9 mm, TV 0.038 -> 0.023
+#:   (kinematics 0.048) (docs/method.md, Losses).
 PRESETS: dict[str, Settings] = {
     "paper": Settings(),
     "fast": Settings(window_steps=101, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0,
