@@ -107,7 +107,7 @@ def test_page_loads_the_clip(studio, page):
     png = _shot(page, "01_loaded")
     img = _canvas_pixels(png)
     assert img.shape[0] == 900 and img.std() > 5  # something is drawn, not a blank page
-    page.get_by_text("Frame").first.wait_for(state="visible", timeout=15_000)
+    page.get_by_text("Frame").filter(visible=True).first.wait_for(timeout=15_000)
     assert st.tracks.n_frames == N_FRAMES
 
 
@@ -347,7 +347,7 @@ def test_advanced_fields_are_labelled_and_choices_are_dropdowns(studio, page):
     page.get_by_label("Window join", exact=True).wait_for(state="visible", timeout=15000)
     time.sleep(1.0)  # the folder's expand animation settles
     for label, *_rest in panels.ADVANCED_FIELDS.values():
-        page.get_by_label(label, exact=True).first.wait_for(state="visible", timeout=15_000)
+        page.get_by_label(label, exact=True).filter(visible=True).first.wait_for(timeout=15_000)
     assert not page.get_by_text("w_root", exact=True).first.is_visible()
     n_undo = len(st.session._undo)
     join = page.get_by_label("Window join", exact=True)
@@ -401,7 +401,7 @@ def test_short_reconstruction_streams_progress(studio, page, page_b):
 
     st._start_run(SimpleNamespace(client=client_b))
     pb.get_by_text("Already running").first.wait_for(timeout=15_000)
-    pb.get_by_text("another tab").first.wait_for(state="visible", timeout=15_000)
+    pb.get_by_text("another tab").filter(visible=True).first.wait_for(timeout=15_000)
     assert st.worker._thread is thread and st.ui.run.running  # the first run goes on, alone
     _shot(pb, "06d_tab_b_refused")
     seen = []
@@ -416,7 +416,7 @@ def test_short_reconstruction_streams_progress(studio, page, page_b):
     assert st.session.result_path.exists()
     time.sleep(1.0)
     _shot(page, "07_reconstructed")
-    page.get_by_text("done").first.wait_for(state="visible", timeout=15_000)
+    page.get_by_text("done").filter(visible=True).first.wait_for(timeout=15_000)
 
 
 def test_download_arrives_and_parses(studio, page):
@@ -429,8 +429,8 @@ def test_download_arrives_and_parses(studio, page):
     # the metrics table of the run (kinematics vs physics rows)
     _wait(lambda: "| Physics |" in st.panels.metrics.content and "Kinematic" in st.panels.metrics.content, 10,
           "the metrics table")
-    page.get_by_role("columnheader", name="Physics").first.wait_for(state="visible", timeout=15_000)
-    page.get_by_role("cell", name="Largest jump (mm)").first.wait_for(state="visible", timeout=15_000)
+    page.get_by_role("columnheader", name="Physics").filter(visible=True).first.wait_for(timeout=15_000)
+    page.get_by_role("cell", name="Largest jump (mm)").filter(visible=True).first.wait_for(timeout=15_000)
     with page.expect_download(timeout=60_000) as dl:
         page.get_by_role("button", name="Download NPZ").click()
     path = ARTIFACTS / dl.value.suggested_filename
@@ -615,7 +615,7 @@ def test_time_range_run_and_cancel_within_a_second(studio, page, monkeypatch):
     page.get_by_text("the complete result").first.wait_for(timeout=10_000)
     _tab(page, "Results")
     page.get_by_text("cancelled partial run").first.wait_for(timeout=10_000)
-    page.get_by_text("frames 2–9").first.wait_for(state="visible", timeout=15_000)
+    page.get_by_text("frames 2–9").filter(visible=True).first.wait_for(timeout=15_000)
     _shot(page, "11_cancelled_keeps_complete")
     st.panels.range_from.value, st.panels.range_to.value = 0, N_FRAMES - 1
     st.session.set_settings(basin_steps=1, iterations=3)
@@ -673,7 +673,7 @@ def test_estimate_from_a_video_uploaded_alone(studio, page, tmp_path, monkeypatc
     _tab(page, "Files")
     button = page.get_by_role("button", name="Estimate from video")
     assert button.is_disabled()
-    page.get_by_text("No plausibility warnings").first.wait_for(state="visible", timeout=15_000)
+    page.get_by_text("No plausibility warnings").filter(visible=True).first.wait_for(timeout=15_000)
     page.locator("input[type=file]").nth(0).set_input_files(str(new / "video.mp4"))
     _wait(lambda: "video" in st.pending, 30, "the video to wait for its estimates")
     _wait(button.is_enabled, 15, "the Estimate button")
