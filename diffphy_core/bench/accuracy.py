@@ -177,12 +177,12 @@ def resample_landmarks(landmarks: np.ndarray, fps: float, start_s: float, second
 def mocap_estimates(path: Path | str, start_s: float, seconds: float, fps: float = VIDEO_FPS,
                     ) -> tuple[KinematicEstimates, np.ndarray]:
     """(clean estimates in the virtual camera, its world_from_camera) of a BVH clip at fps (Hz)."""
-    bvh = _require("diffphy_core.importers.bvh", "the accuracy benchmark")
-    motion = bvh.load_bvh(path)
-    lm, mocap_fps = bvh.bvh_landmarks_world(motion)
     if not (np.isfinite(fps) and fps > 0):
         raise InputError("<command line>", f"--fps {fps} is not a frame rate.", "give a positive number of frames per second.",
                          "fps")
+    bvh = _require("diffphy_core.importers.bvh", "the accuracy benchmark")
+    motion = bvh.load_bvh(path)
+    lm, mocap_fps = bvh.bvh_landmarks_world(motion)
     lm_out = resample_landmarks(np.asarray(lm, np.float64), float(mocap_fps), start_s, seconds, out_fps=fps)
     est, world_from_camera = bvh.mocap_to_estimates(lm_out, fps)
     return est, np.asarray(world_from_camera, np.float64)
