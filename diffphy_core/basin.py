@@ -87,11 +87,20 @@ def basin_hopping(evaluate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]
     return x_cur, f_cur
 
 
+def _row(tree, i: int):
+    """Row i of a tuple / dict / array tree with a leading row axis."""
+    if isinstance(tree, dict):
+        return {k: _row(v, i) for k, v in tree.items()}
+    if isinstance(tree, (tuple, list)):
+        return type(tree)(_row(v, i) for v in tree)
+    return tree[i]
+
+
 class Evaluator:
     """The objective as basin_hopping calls it.
 
     single(x) -> (f, g, frames, aux) serves calls of one row when M == 1; rows(X (M, n)) -> (f (M,),
-    g (M, n), frames (M, ...)) serves the rest, padded to M rows so that the batched function
+    g (M, n), frames (M, ...)[, aux with a leading M axis]) serves the rest, padded to M rows so that the batched function
     compiles once. cancel() is asked before each call. A row whose f or g is not finite (a NaN
     rollout) comes back as f = 1e12, g = 0, so the line search backs off. grad_mask (n,) zeroes
     gradient entries of fixed variables. Keeps the lowest point seen (best_f, best_x, its frames,
@@ -114,8 +123,12 @@ class Evaluator:
             F, G, FR, AUX = np.array([f]), np.array(g)[None], [frames], [aux]
         else:
             pad = np.concatenate([X, np.repeat(X[-1:], self.M - m, 0)]) if m < self.M else X
-            F, G, FR = self.rows(pad)
-            F, G, AUX = np.array(F[:m], np.float64), np.array(G[:m], np.float64), [None] * m
+            out = self.rows(pad)
+            F, G, FR = out[:3]
+            F, G = np.array(F[:m], np.float64), np.array(G[:m], np.float64)
+            # rows(X) may also return the rollout aux of every row (a tuple or dict of arrays with a
+            # leading row axis): then the best row keeps it as best_aux, like a single call's
+            AUX = [_row(out[3], i) for i in range(m)] if len(out) > 3 else [None] * m
         self.evaluations += m
         for i in range(m):
             if not (np.isfinite(F[i]) and np.all(np.isfinite(G[i]))):

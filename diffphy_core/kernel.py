@@ -219,21 +219,28 @@ class WindowObjective:
         self.layout = self.kernel.layout
         self.n_knot, self.n_vars = self.layout.n_knot, self.layout.n_vars
 
-    def value_and_grad_rows(self, X: np.ndarray, args: WindowArgs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def value_and_grad_rows(self, X: np.ndarray, args: WindowArgs, with_aux: bool = False) -> tuple:
         """Loss, gradient and per-frame states at M points of one window (vmap, args shared):
-        X (M, n_vars) -> (f (M,), g (M, n_vars), qpos_frames (M, F+1, 71)), numpy. A new M
-        compiles anew, so callers keep M fixed (basin.batch_rows)."""
+        X (M, n_vars) -> (f (M,), g (M, n_vars), qpos_frames (M, F+1, 71)), numpy, and with_aux the
+        whole rollout aux of every row too (value_and_grad's aux with a leading M axis; numpy). A
+        new M compiles anew, so callers keep M fixed (basin.batch_rows).
+
+        The aux comes back from the same program either way: a search that keeps its best row's
+        rollout needs no second, one-row program (on a GPU, tracing that one cost 13 s of a 96 s run)."""
         import jax
 
         k = self.kernel
         if k.rows_vg is None:
             def one(x, args, consts):
                 (f, aux), g = jax.value_and_grad(k.loss_fn, has_aux=True)(x, args, consts)
-                return f, g, aux[0]
+                return f, g, aux
 
             k.rows_vg = jax.jit(jax.vmap(one, in_axes=(0, None, None)))
-        f, g, qf = k.rows_vg(X, args, self.consts)
-        return np.asarray(f), np.asarray(g), np.asarray(qf)
+        f, g, aux = k.rows_vg(X, args, self.consts)
+        if with_aux:
+            aux = jax.tree_util.tree_map(np.asarray, aux)
+            return np.asarray(f), np.asarray(g), aux[0], aux
+        return np.asarray(f), np.asarray(g), np.asarray(aux[0])
 
     def batched_value_and_grad(self, X: np.ndarray, batched_args: WindowArgs) -> tuple[jax.Array, jax.Array]:
         """Loss and gradient of B independent problems at once (vmap): X (B, n_vars), every field of

@@ -24,6 +24,13 @@ trips each). On one H100 "select" made a 203-step window's loss + gradient 1.24x
 the rest of the per-step time is the step's many small kernels. On the 2-core CPU one run gave
 0.91 s (cond) and 0.80 s (select), within that machine's noise, so MJX's own "cond" stays the CPU
 default until a longer measurement says otherwise.
+
+`loop="while"` runs the forward-only solve of the implicit gradient in real `lax.while_loop`s, MJX's
+stock loops: each Newton iteration and line search stops once converged, where "select" computes all
+`iterations` x (1 + ls_iterations) trips of every step. Reverse mode never enters that solve (its
+inputs are stop_gradient'ed), so nothing needs the loops to be differentiable there. Where reverse mode
+does go through the solver (the unrolled gradient, or a problem outside the implicit closed form),
+"while" falls back to "cond".
 """
 from __future__ import annotations
 
@@ -32,17 +39,27 @@ import io
 import types
 
 import jax
+from jax.ad_checkpoint import checkpoint_name
 
 # mujoco.mjx prints "Failed to import warp" when the optional MJWarp backend is absent; we never use it
 with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx  # noqa: F401
     from mujoco.mjx._src import solver as _solver
 
-_state = {"iterations": 4, "installed": False, "loop": "cond", "gradient": "unrolled"}
+_state = {"iterations": 4, "installed": False, "loop": "cond", "gradient": "unrolled", "forward_only": False}
 _STOCK_SCAN = _solver._while_loop_scan
 _STOCK_SOLVE = _solver.solve
-LOOPS = ("cond", "select")
+LOOPS = ("cond", "select", "while")
 GRADIENTS = ("unrolled", "implicit")
+#: name of the implicit solve's result (jax.ad_checkpoint.checkpoint_name): a jax.checkpoint with the
+#: policy `keep_solution` saves it, so reverse mode re-runs the step around the solve but not the
+#: solve itself, the costliest part of the step
+SOLUTION_NAME = "diffphy_mjx_solver_qacc"
+
+
+def keep_solution():
+    """jax.checkpoint policy that saves the named solver results and recomputes the rest."""
+    return jax.checkpoint_policies.save_only_these_names(SOLUTION_NAME)
 
 
 def _select_while_loop_scan(cond_fun, body_fun, init_val, max_iter):
@@ -59,8 +76,27 @@ def _select_while_loop_scan(cond_fun, body_fun, init_val, max_iter):
     return jax.lax.scan(trip, (init_val, cond_fun(init_val)), None, length=max_iter)[0][0]
 
 
+def _while_loop_bounded(cond_fun, body_fun, init_val, max_iter):
+    """lax.while_loop of body_fun while cond_fun holds, at most max_iter trips: the result of
+    `_while_loop_scan`, without its trips after convergence. Not reverse-differentiable."""
+    import jax.numpy as jnp
+
+    def cond(carry):
+        val, i = carry
+        return (i < max_iter) & cond_fun(val)
+
+    def body(carry):
+        val, i = carry
+        return body_fun(val), i + 1
+
+    return jax.lax.while_loop(cond, body, (init_val, jnp.int32(0)))[0]
+
+
 def _loop_scan(cond_fun, body_fun, init_val, max_iter):
-    impl = _select_while_loop_scan if _state["loop"] == "select" else _STOCK_SCAN
+    loop = _state["loop"]
+    if loop == "while":
+        loop = "while" if _state["forward_only"] else "cond"
+    impl = {"select": _select_while_loop_scan, "while": _while_loop_bounded}.get(loop, _STOCK_SCAN)
     return impl(cond_fun, body_fun, init_val, max_iter)
 
 
@@ -113,8 +149,12 @@ def _implicit_solve(m, d):
     impl, mi = d._impl, m._impl
     if m.opt.cone != ConeType.PYRAMIDAL or mi.dof_hasfrictionloss.any() or mi.tendon_hasfrictionloss.any():
         return _STOCK_SOLVE(m, d)
-    sol = _STOCK_SOLVE(jax.lax.stop_gradient(m), jax.lax.stop_gradient(d))
-    qacc = jax.lax.stop_gradient(sol.qacc)
+    _state["forward_only"] = True  # read while tracing: this solve is never differentiated
+    try:
+        sol = _STOCK_SOLVE(jax.lax.stop_gradient(m), jax.lax.stop_gradient(d))
+    finally:
+        _state["forward_only"] = False
+    qacc = checkpoint_name(jax.lax.stop_gradient(sol.qacc), SOLUTION_NAME)
     J, D, aref = impl.efc_J, impl.efc_D, impl.efc_aref
     active = (J @ qacc - aref < 0).at[: impl.ne + impl.nf].set(True)
     active = jax.lax.stop_gradient(active.astype(qacc.dtype))
@@ -141,7 +181,8 @@ class _JaxShim(types.SimpleNamespace):
 def install(iterations: int, loop: str = "cond", gradient: str = "unrolled") -> None:
     """Route solve's while_loop through a fixed-trip scan of `iterations` trips, both that scan and
     the line search's through `loop` ("cond": MJX's own; "select": branch-free), and reverse mode
-    through `gradient` ("unrolled" or "implicit").
+    through `gradient` ("unrolled" or "implicit"). "while" applies to the implicit gradient's
+    forward-only solve; elsewhere it is "cond".
 
     Call before tracing a function that steps MJX (both are read at trace time).
     """

@@ -258,7 +258,7 @@ def _solve_window(obj: WindowObjective, setup, settings: Settings, plan: WindowP
     if not free:
         mask = np.ones(obj.n_vars)
         mask[layout.init_slice] = 0.0
-    ev = basin.Evaluator(lambda x: _single(obj, x, args), lambda X: obj.value_and_grad_rows(X, args),
+    ev = basin.Evaluator(lambda x: _single(obj, x, args), lambda X: obj.value_and_grad_rows(X, args, with_aux=True),
                          basin.batch_rows(settings), cancel, on_best, mask)
     x0 = window_start_point(obj.n_vars, plan, start, guess, prev)
     kin_root = args.kin_q[:, :3]
@@ -280,8 +280,8 @@ def _solve_window(obj: WindowObjective, setup, settings: Settings, plan: WindowP
         cancelled = True
     best_f, best_aux = ev.best_f, ev.best_aux
     if best_aux is None:
-        # a batched search keeps no rollouts: simulate its best point (or, cancelled before the
-        # first evaluation, the start point)
+        # cancelled before the first evaluation: simulate the start point (a search keeps its
+        # best point's rollout, batched or not)
         if ev.best_x is None:
             # loss + gradient, not the forward alone: that one may never have been compiled, and
             # compiling it made a cancel between windows take 16 s in the studio

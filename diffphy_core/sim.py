@@ -78,8 +78,9 @@ class SimOptions:
     dtype: str = "float64"  # "float32": the rollout runs in single precision (inputs/outputs cast)
     remat_every: int = 1  # jax.checkpoint a block of this many steps; 0 = no checkpoint (memory grows with S)
     # how the solver's fixed-trip loops skip converged trips (mjx_solver.LOOPS): "cond" branches,
-    # "select" computes every trip and keeps the converged value (no host sync on a GPU); "auto":
-    # "select" on a GPU, "cond" elsewhere
+    # "select" computes every trip and keeps the converged value (no host sync on a GPU), "while"
+    # stops at convergence in the implicit gradient's forward-only solve; "auto": "while" on a GPU,
+    # "cond" elsewhere
     solver_loop: str = "auto"
     # how reverse mode goes through the constraint solver (mjx_solver.GRADIENTS): "unrolled" back
     # through its fixed trips; "implicit" one linear solve with the Hessian at the solution
@@ -272,7 +273,7 @@ def resolve_solver_loop(loop: str) -> str:
     from . import mjx_solver
 
     if loop == "auto":
-        return "select" if jax.default_backend() == "gpu" else "cond"
+        return "while" if jax.default_backend() == "gpu" else "cond"
     if loop not in mjx_solver.LOOPS:
         raise ValueError(f"SimOptions.solver_loop: {loop!r} is not one of auto, {', '.join(mjx_solver.LOOPS)}")
     return loop
@@ -281,18 +282,26 @@ def resolve_solver_loop(loop: str) -> str:
 def _scan_steps(step, state0, xs, remat_every: int):
     """lax.scan of step over xs' leading axis, with jax.checkpoint around blocks of remat_every
     steps (0: none). Blocks are an outer scan over an inner one; a remainder of S % k steps runs
-    as a last, shorter block. Returns the stacked per-step outputs."""
+    as a last, shorter block. Returns the stacked per-step outputs.
+
+    The checkpoints keep the contact solver's results (mjx_solver.keep_solution: 54 numbers a
+    step), so the backward pass recomputes each step without solving its contacts again."""
+    import functools
+
     import jax
     import jax.numpy as jnp
 
+    from . import mjx_solver
+
     S = xs.shape[0]
     k = remat_every
+    checkpoint = functools.partial(jax.checkpoint, policy=mjx_solver.keep_solution())
     if k == 0:
         return jax.lax.scan(step, state0, xs)[1]
     if k == 1:
-        return jax.lax.scan(jax.checkpoint(step), state0, xs)[1]
+        return jax.lax.scan(checkpoint(step), state0, xs)[1]
 
-    @jax.checkpoint
+    @checkpoint
     def block(state, xb):
         return jax.lax.scan(step, state, xb)
 

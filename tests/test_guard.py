@@ -33,9 +33,9 @@ class _Counting:
         self.calls += 1
         return self._obj.value_and_grad(x, args)
 
-    def value_and_grad_rows(self, X, args):
+    def value_and_grad_rows(self, X, args, **kw):
         self.calls += len(X)
-        return self._obj.value_and_grad_rows(X, args)
+        return self._obj.value_and_grad_rows(X, args, **kw)
 
 
 def _run(demo_estimates, demo_setup, settings, objective):

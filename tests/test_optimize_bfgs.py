@@ -148,3 +148,26 @@ def test_search_stops_after_its_evaluation_budget_without_a_step():
                         max_evals_without_step=4)
     assert F.tolist() == [1.0, 1.0] and np.all(X == 0)
     assert sum(calls) == 2 + 2 * 3  # the starts, then 3 trials each (the start counts as one)
+
+
+def test_batched_evaluator_keeps_the_best_rows_own_rollout():
+    """basin.Evaluator with M = 3 rows: the aux tree (tuple with a dict inside, a leading row axis)
+    that rows() returns is cut to the lowest row's, as a one-row call's would be; padding rows never win."""
+    from diffphy_core.basin import Evaluator
+
+    def rows(X):
+        f = np.sum((X - 1.0) ** 2, axis=1)
+        aux = (X * 10.0, {"loss": f.copy()})
+        return f, 2 * (X - 1.0), X[:, :1], aux
+
+    ev = Evaluator(single=None, rows=rows, M=3)
+    X = np.array([[3.0, 0.0], [1.0, 1.5]])  # two rows, padded with a copy of the last
+    F, G = ev(X)
+    np.testing.assert_allclose(F, [5.0, 0.25])
+    assert ev.best_f == 0.25
+    np.testing.assert_allclose(ev.best_aux[0], [10.0, 15.0])
+    assert ev.best_aux[1]["loss"] == 0.25
+    np.testing.assert_allclose(ev.best_frames, [1.0])
+    ev(np.array([[1.0, 1.1]]))  # a lower point replaces it
+    np.testing.assert_allclose(ev.best_aux[0], [10.0, 11.0])
+    assert ev.evaluations == 3

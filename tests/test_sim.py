@@ -60,11 +60,13 @@ def _swing_targets(S, dt_s):
 LEAN = dict(dtype="float32", remat_every=0, max_contacts=12)
 
 
-#: the GPU's branch-free solver loops (mjx_solver: jnp.where instead of lax.cond), forced on here
+#: the branch-free solver loops (mjx_solver: jnp.where instead of lax.cond), forced on here
 SELECT = dict(solver_loop="select")
+#: the GPU's default: real while loops in the implicit gradient's forward-only solve
+WHILE = dict(solver_loop="while")
 
 
-@pytest.mark.parametrize("speed", [{}, LEAN, SELECT], ids=["stock", "lean", "select"])
+@pytest.mark.parametrize("speed", [{}, LEAN, SELECT, WHILE], ids=["stock", "lean", "select", "while"])
 def test_mjx_matches_mujoco_c(standing, speed):
     import dataclasses
 
@@ -193,8 +195,8 @@ def stock_rollout_loss(standing):
 BLOCKS_SELECT_UNROLLED = dict(remat_every=7, solver_gradient="unrolled", **SELECT)
 
 
-@pytest.mark.parametrize("speed,rtol", [(BLOCKS_SELECT_UNROLLED, 1e-4), (LEAN, 3e-2)],
-                         ids=["blocks_select_unrolled", "lean"])
+@pytest.mark.parametrize("speed,rtol", [(BLOCKS_SELECT_UNROLLED, 1e-4), (dict(LEAN, **WHILE), 3e-2)],
+                         ids=["blocks_select_unrolled", "lean_while"])
 def test_speed_options_gradient_matches_float64_finite_differences(standing, stock_rollout_loss, speed, rtol):
     """Directional derivative of a 42-step rollout loss (feet on the ground) along a PD-target
     direction: autodiff with the speed options vs central differences of the stock float64 rollout
@@ -243,7 +245,7 @@ def test_bad_speed_options_name_the_field(standing):
     with pytest.raises(ValueError, match="max_contacts"):
         sim.build_model(b, scene, sim.SimOptions(max_contacts=-1))
     with pytest.raises(ValueError, match="SimOptions.solver_loop"):
-        sim.MjxRollout(model, sim.SimOptions(solver_loop="while"))
+        sim.MjxRollout(model, sim.SimOptions(solver_loop="unroll"))
     with pytest.raises(ValueError, match="SimOptions.solver_gradient"):
         sim.MjxRollout(model, sim.SimOptions(solver_gradient="adjoint"))
 

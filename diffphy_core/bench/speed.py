@@ -275,8 +275,9 @@ def register(bsub: argparse._SubParsersAction) -> None:
     g.add_argument("--remat-every", type=int, help="steps per jax.checkpoint block (0: none)")
     g.add_argument("--max-contacts", type=int, help="deepest contact points MJX keeps per step (0: all)")
     g.add_argument("--ls-iterations", type=int, help="line-search trips per solver iteration")
-    g.add_argument("--solver-loop", choices=("auto", "cond", "select"),
-                   help="solver loops: cond (branch), select (branch-free; the GPU default), auto")
+    g.add_argument("--solver-loop", choices=("auto", "cond", "select", "while"),
+                   help="solver loops: cond (branch), select (branch-free), while (stops at convergence; the GPU "
+                        "default), auto")
     g.add_argument("--solver-gradient", choices=("unrolled", "implicit"),
                    help="reverse mode through the solver: unrolled trips, or implicit (one solve at the solution)")
     g.add_argument("--lean", action="store_true",
