@@ -77,6 +77,13 @@ class SimOptions:
     # ---- speed knobs of the MJX rollout (MjxRollout); defaults keep the original behaviour
     dtype: str = "float64"  # "float32": the rollout runs in single precision (inputs/outputs cast)
     remat_every: int = 1  # jax.checkpoint a block of this many steps; 0 = no checkpoint (memory grows with S)
+    # what the checkpoints keep besides their inputs (REMAT_KEEPS): "solution" the contact solver's
+    # result (mjx_solver.keep_solution), so reverse mode does not solve each step's contacts again;
+    # "none" recomputes everything; "auto": "solution" on a GPU, "none" elsewhere. On the 2-core CPU
+    # the default window's loss + gradient took 0.182 against 0.214 s (two runs, README "Speed"),
+    # but 4 s of Bandai walk ran no faster (5.3 against 5.5 s a window) and its results moved by
+    # rounding (19.0 against 12.9 mm, one run each), so the CPU keeps the tables' arithmetic
+    remat_keep: str = "auto"
     # how the solver's fixed-trip loops skip converged trips (mjx_solver.LOOPS): "cond" branches,
     # "select" computes every trip and keeps the converged value (no host sync on a GPU), "while"
     # stops at convergence in the implicit gradient's forward-only solve; "auto": "while" on a GPU,
@@ -221,6 +228,7 @@ class MjxRollout:
             self.mx = _cast_floats(self.mx, self._dtype)
         self._mjx = mjx
         self._remat_every = options.remat_every if remat else 0
+        self._remat_keep = resolve_remat_keep(options.remat_keep)
         self._jax = jax
 
     def rollout(self, qpos0: jax.Array, qvel0: jax.Array, targets: jax.Array,
@@ -263,7 +271,7 @@ class MjxRollout:
             return new, new[:2]
 
         state0 = (qpos0, qvel0, d0.qacc_warmstart)
-        return _scan_steps(step, state0, targets, self._remat_every)
+        return _scan_steps(step, state0, targets, self._remat_every, self._remat_keep)
 
 
 def resolve_solver_loop(loop: str) -> str:
@@ -279,13 +287,28 @@ def resolve_solver_loop(loop: str) -> str:
     return loop
 
 
-def _scan_steps(step, state0, xs, remat_every: int):
+REMAT_KEEPS = ("none", "solution")
+
+
+def resolve_remat_keep(keep: str) -> str:
+    """SimOptions.remat_keep with "auto" decided for the default JAX backend."""
+    import jax
+
+    if keep == "auto":
+        return "solution" if jax.default_backend() == "gpu" else "none"
+    if keep not in REMAT_KEEPS:
+        raise ValueError(f"SimOptions.remat_keep: {keep!r} is not one of auto, {', '.join(REMAT_KEEPS)}")
+    return keep
+
+
+def _scan_steps(step, state0, xs, remat_every: int, keep: str = "none"):
     """lax.scan of step over xs' leading axis, with jax.checkpoint around blocks of remat_every
     steps (0: none). Blocks are an outer scan over an inner one; a remainder of S % k steps runs
     as a last, shorter block. Returns the stacked per-step outputs.
 
-    The checkpoints keep the contact solver's results (mjx_solver.keep_solution: 54 numbers a
-    step), so the backward pass recomputes each step without solving its contacts again."""
+    keep="solution": the checkpoints keep the contact solver's results (mjx_solver.keep_solution:
+    54 numbers a step), so the backward pass recomputes each step without solving its contacts
+    again; "none" keeps only the checkpoints' inputs."""
     import functools
 
     import jax
@@ -295,7 +318,8 @@ def _scan_steps(step, state0, xs, remat_every: int):
 
     S = xs.shape[0]
     k = remat_every
-    checkpoint = functools.partial(jax.checkpoint, policy=mjx_solver.keep_solution())
+    policy = mjx_solver.keep_solution() if keep == "solution" else None
+    checkpoint = functools.partial(jax.checkpoint, policy=policy)
     if k == 0:
         return jax.lax.scan(step, state0, xs)[1]
     if k == 1:

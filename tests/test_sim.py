@@ -195,8 +195,13 @@ def stock_rollout_loss(standing):
 BLOCKS_SELECT_UNROLLED = dict(remat_every=7, solver_gradient="unrolled", **SELECT)
 
 
-@pytest.mark.parametrize("speed,rtol", [(BLOCKS_SELECT_UNROLLED, 1e-4), (dict(LEAN, **WHILE), 3e-2)],
-                         ids=["blocks_select_unrolled", "lean_while"])
+#: what "auto" picks on a GPU (real while loops in the forward-only solve, checkpoints that keep the
+#: solver's result), in blocks of 7 steps, float64; the contact cap changes nothing while standing
+GPU_DEFAULTS = dict(remat_every=7, remat_keep="solution", max_contacts=12, **WHILE)
+
+
+@pytest.mark.parametrize("speed,rtol", [(BLOCKS_SELECT_UNROLLED, 1e-4), (GPU_DEFAULTS, 1e-4), (LEAN, 3e-2)],
+                         ids=["blocks_select_unrolled", "gpu_defaults", "lean"])
 def test_speed_options_gradient_matches_float64_finite_differences(standing, stock_rollout_loss, speed, rtol):
     """Directional derivative of a 42-step rollout loss (feet on the ground) along a PD-target
     direction: autodiff with the speed options vs central differences of the stock float64 rollout
@@ -246,6 +251,8 @@ def test_bad_speed_options_name_the_field(standing):
         sim.build_model(b, scene, sim.SimOptions(max_contacts=-1))
     with pytest.raises(ValueError, match="SimOptions.solver_loop"):
         sim.MjxRollout(model, sim.SimOptions(solver_loop="unroll"))
+    with pytest.raises(ValueError, match="SimOptions.remat_keep"):
+        sim.MjxRollout(model, sim.SimOptions(remat_keep="all"))
     with pytest.raises(ValueError, match="SimOptions.solver_gradient"):
         sim.MjxRollout(model, sim.SimOptions(solver_gradient="adjoint"))
 

@@ -278,6 +278,9 @@ def register(bsub: argparse._SubParsersAction) -> None:
     g.add_argument("--solver-loop", choices=("auto", "cond", "select", "while"),
                    help="solver loops: cond (branch), select (branch-free), while (stops at convergence; the GPU "
                         "default), auto")
+    g.add_argument("--remat-keep", choices=("auto", "none", "solution"),
+                   help="what the checkpoints keep: none (recompute all), solution (the contact solver's result; "
+                        "the GPU default), auto")
     g.add_argument("--solver-gradient", choices=("unrolled", "implicit"),
                    help="reverse mode through the solver: unrolled trips, or implicit (one solve at the solution)")
     g.add_argument("--lean", action="store_true",
@@ -291,7 +294,7 @@ def register(bsub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     batches = tuple(int(b) for b in args.batches.split(",") if b)
     over = dict(LEAN) if args.lean else {}
-    for k in ("dtype", "remat_every", "max_contacts", "ls_iterations", "solver_loop", "solver_gradient"):
+    for k in ("dtype", "remat_every", "max_contacts", "ls_iterations", "solver_loop", "remat_keep", "solver_gradient"):
         if getattr(args, k) is not None:
             over[k] = getattr(args, k)
     out = run_speed(args.window_steps, args.sim_dt, batches, args.repeats, log=lambda s: print(s, flush=True),
