@@ -126,8 +126,12 @@ class WindowKernel:
             join = JOIN_POSE_WEIGHT * jnp.sum(dq ** 2) + JOIN_VEL_WEIGHT * jnp.sum(dv ** 2)
             return losses.total_loss(terms, w) + args.join_weight * join, (qf, vf, terms, u, q_before, v_before)
 
+        from .traced_cache import CachedJit
+
         self.loss_fn = window_loss
-        self.vg = jax.jit(jax.value_and_grad(window_loss, has_aux=True))
+        # what the traced program depends on besides its arguments' structure (traced_cache)
+        self.program_key = (repr(options), repr(settings.loss_shape()), plan.frames, plan.steps_per_frame)
+        self.vg = CachedJit(jax.value_and_grad(window_loss, has_aux=True), ("vg",) + self.program_key)
         self.fwd = jax.jit(window_loss)
         self.simulate = jax.jit(self.rollout.rollout)
         self.batched_vg = None
@@ -229,13 +233,15 @@ class WindowObjective:
         rollout needs no second, one-row program (on a GPU, tracing that one cost 13 s of a 96 s run)."""
         import jax
 
+        from .traced_cache import CachedJit
+
         k = self.kernel
         if k.rows_vg is None:
             def one(x, args, consts):
                 (f, aux), g = jax.value_and_grad(k.loss_fn, has_aux=True)(x, args, consts)
                 return f, g, aux
 
-            k.rows_vg = jax.jit(jax.vmap(one, in_axes=(0, None, None)))
+            k.rows_vg = CachedJit(jax.vmap(one, in_axes=(0, None, None)), ("rows",) + k.program_key)
         f, g, aux = k.rows_vg(X, args, self.consts)
         if with_aux:
             aux = jax.tree_util.tree_map(np.asarray, aux)
