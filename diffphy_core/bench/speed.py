@@ -116,6 +116,7 @@ def run_speed(window_steps: int = 960, sim_dt_s: float = 0.001, batches: Sequenc
                                 dataclasses.replace(base.options, **sim_overrides))
     out["sim_options"] = dataclasses_asdict(obj.options)
     out["solver_loop"] = sim.resolve_solver_loop(obj.options.solver_loop)  # what "auto" became here
+    out["remat_keep"] = sim.resolve_remat_keep(obj.options.remat_keep)
     args = _window_args(setup, plan, 0, setup.kin_qpos_frames[0], setup.kin_qvel_frames[0], True)
     x = np.zeros(obj.n_vars)
     targets = np.asarray(obj.value(x, args)[1][3])  # the per-step PD targets of this window
