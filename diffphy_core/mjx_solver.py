@@ -37,6 +37,7 @@ from __future__ import annotations
 import contextlib
 import io
 import types
+from typing import Callable
 
 import jax
 from jax.ad_checkpoint import checkpoint_name
@@ -57,7 +58,7 @@ GRADIENTS = ("unrolled", "implicit")
 SOLUTION_NAME = "diffphy_mjx_solver_qacc"
 
 
-def keep_solution():
+def keep_solution() -> Callable:
     """jax.checkpoint policy that saves the named solver results and recomputes the rest."""
     return jax.checkpoint_policies.save_only_these_names(SOLUTION_NAME)
 

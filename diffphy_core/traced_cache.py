@@ -26,12 +26,15 @@ import os
 import pickle
 from functools import lru_cache
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from . import jax_setup
 from .atomic import write_atomic
+
+if TYPE_CHECKING:
+    import jax
 
 log = logging.getLogger(__name__)
 MODES = ("auto", "on", "off")
@@ -100,7 +103,7 @@ class CachedJit:
         self._calls: dict = {}  # argument treedef -> (jitted exported call, output treedef)
         self.source = "plain"  # how the last new program was had: plain, exported, loaded
 
-    def lower(self, *args):
+    def lower(self, *args) -> "jax.stages.Lowered":
         """The directly traced program (jax.jit(fn).lower): what a cache entry was exported from."""
         return self._plain.lower(*args)
 
