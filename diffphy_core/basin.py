@@ -100,11 +100,12 @@ class Evaluator:
     """The objective as basin_hopping calls it.
 
     single(x) -> (f, g, frames, aux) serves calls of one row when M == 1; rows(X (M, n)) -> (f (M,),
-    g (M, n), frames (M, ...)[, aux with a leading M axis]) serves the rest, padded to M rows so that the batched function
-    compiles once. cancel() is asked before each call. A row whose f or g is not finite (a NaN
-    rollout) comes back as f = 1e12, g = 0, so the line search backs off. grad_mask (n,) zeroes
-    gradient entries of fixed variables. Keeps the lowest point seen (best_f, best_x, its frames,
-    and aux when a single call found it) and calls on_best(self) on each new lowest."""
+    g (M, n), frames (M, ...)[, aux with a leading M axis]) serves the rest, padded to M rows so
+    that the batched function compiles once. cancel() is asked before each call. A row whose f or
+    g is not finite (a NaN rollout) comes back as f = 1e12, g = 0, so the line search backs off.
+    grad_mask (n,) zeroes gradient entries of fixed variables. Keeps the lowest point seen (best_f,
+    best_x, its frames, and its aux when the call that found it returned one) and calls
+    on_best(self) on each new lowest."""
 
     def __init__(self, single, rows, M: int, cancel=None, on_best=None, grad_mask=None):
         self.single, self.rows, self.M = single, rows, M
