@@ -88,12 +88,10 @@ def basin_hopping(evaluate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]
 
 
 def _row(tree, i: int):
-    """Row i of a tuple / dict / array tree with a leading row axis."""
-    if isinstance(tree, dict):
-        return {k: _row(v, i) for k, v in tree.items()}
-    if isinstance(tree, (tuple, list)):
-        return type(tree)(_row(v, i) for v in tree)
-    return tree[i]
+    """Row i of a tree of arrays with a leading row axis."""
+    import jax
+
+    return jax.tree_util.tree_map(lambda a: a[i], tree)
 
 
 class Evaluator:
@@ -119,6 +117,7 @@ class Evaluator:
         if self.cancel is not None and self.cancel():
             raise Cancelled()
         m = len(X)
+        aux_rows = None
         if self.M == 1 and m == 1:
             f, g, frames, aux = self.single(X[0])
             F, G, FR, AUX = np.array([f]), np.array(g)[None], [frames], [aux]
@@ -127,9 +126,10 @@ class Evaluator:
             out = self.rows(pad)
             F, G, FR = out[:3]
             F, G = np.array(F[:m], np.float64), np.array(G[:m], np.float64)
-            # rows(X) may also return the rollout aux of every row (a tuple or dict of arrays with a
-            # leading row axis): then the best row keeps it as best_aux, like a single call's
-            AUX = [_row(out[3], i) for i in range(m)] if len(out) > 3 else [None] * m
+            # rows(X) may also return the rollout aux of every row (a tree of arrays with a leading
+            # row axis): then a new best row keeps its slice as best_aux, like a single call's
+            aux_rows = out[3] if len(out) > 3 else None
+            AUX = [None] * m
         self.evaluations += m
         for i in range(m):
             if not (np.isfinite(F[i]) and np.all(np.isfinite(G[i]))):
@@ -139,7 +139,8 @@ class Evaluator:
                 G[i] *= self.grad_mask
             if F[i] < self.best_f:
                 self.best_f, self.best_x = float(F[i]), np.array(X[i])
-                self.best_frames, self.best_aux = np.asarray(FR[i]), AUX[i]
+                self.best_frames = np.asarray(FR[i])
+                self.best_aux = AUX[i] if aux_rows is None else _row(aux_rows, i)
                 if self.on_best is not None:
                     self.on_best(self)
         return F, G

@@ -233,10 +233,10 @@ class WindowObjective:
         rollout needs no second, one-row program (on a GPU, tracing that one cost 13 s of a 96 s run)."""
         import jax
 
-        from .traced_cache import CachedJit
-
         k = self.kernel
         if k.rows_vg is None:
+            from .traced_cache import CachedJit
+
             def one(x, args, consts):
                 (f, aux), g = jax.value_and_grad(k.loss_fn, has_aux=True)(x, args, consts)
                 return f, g, aux

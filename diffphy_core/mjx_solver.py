@@ -95,8 +95,8 @@ def _while_loop_bounded(cond_fun, body_fun, init_val, max_iter):
 
 def _loop_scan(cond_fun, body_fun, init_val, max_iter):
     loop = _state["loop"]
-    if loop == "while":
-        loop = "while" if _state["forward_only"] else "cond"
+    if loop == "while" and not _state["forward_only"]:
+        loop = "cond"  # reverse mode goes through this solve: while_loop cannot be differentiated
     impl = {"select": _select_while_loop_scan, "while": _while_loop_bounded}.get(loop, _STOCK_SCAN)
     return impl(cond_fun, body_fun, init_val, max_iter)
 

@@ -85,10 +85,17 @@ def program_key(key: tuple, args: tuple) -> str:
     h.update(repr(key).encode())
     h.update(jax.default_backend().encode())
     h.update(pickle.dumps(treedef))
-    for leaf in leaves:
-        a = np.asarray(leaf) if not hasattr(leaf, "dtype") else leaf
-        h.update(f"{tuple(a.shape)}{np.dtype(a.dtype).str};".encode())
+    for spec in map(_spec, leaves):
+        h.update(f"{tuple(spec.shape)}{np.dtype(spec.dtype).str};".encode())
     return h.hexdigest()[:32]
+
+
+def _spec(leaf) -> "jax.ShapeDtypeStruct":
+    """Shape and dtype of an argument leaf (an array, or a Python / numpy scalar)."""
+    import jax
+
+    a = leaf if hasattr(leaf, "dtype") else np.asarray(leaf)
+    return jax.ShapeDtypeStruct(np.shape(a), a.dtype)
 
 
 class CachedJit:
@@ -100,7 +107,8 @@ class CachedJit:
 
         self.fn, self.key = fn, key
         self._plain = jax.jit(fn)
-        self._calls: dict = {}  # argument treedef -> (jitted exported call, output treedef)
+        self._calls: dict = {}  # argument treedef -> jitted exported call (False: export failed)
+        self._enabled: bool | None = None  # enabled(), read at the first call
         self.source = "plain"  # how the last new program was had: plain, exported, loaded
 
     def lower(self, *args) -> "jax.stages.Lowered":
@@ -110,7 +118,9 @@ class CachedJit:
     def __call__(self, *args):
         import jax
 
-        if not enabled():
+        if self._enabled is None:
+            self._enabled = enabled()
+        if not self._enabled:
             return self._plain(*args)
         leaves, treedef = jax.tree_util.tree_flatten(args)
         call = self._calls.get(treedef)
@@ -136,10 +146,8 @@ class CachedJit:
             def flat(*ls):
                 return self.fn(*jax.tree_util.tree_unflatten(treedef, ls))
 
-            specs = [jax.ShapeDtypeStruct(np.shape(leaf), np.asarray(leaf).dtype if not hasattr(leaf, "dtype")
-                                          else leaf.dtype) for leaf in leaves]
             try:
-                exported = export.export(jax.jit(flat))(*specs)
+                exported = export.export(jax.jit(flat))(*map(_spec, leaves))
                 blob = exported.serialize()
             except Exception as e:  # no flatbuffers, a custom call jax.export refuses, ...
                 log.warning("traced-program cache: cannot export %s (%s); tracing each run", self.key[:1], e)
