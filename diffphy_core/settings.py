@@ -53,6 +53,7 @@ class Settings:
     max_line_search_evals: int = 20  # evaluations without an accepted BFGS step that end a local search
     contact: str = "all"  # capsules that collide with the world: all, lower, feet (body.CONTACT_SETS)
     dtype: str = "float64"  # precision of the simulated rollout (sim.SimOptions.dtype): float64 or float32
+    contact_timeconst_s: float = 0.0  # body-world contact time constant, s (sim.SimOptions; 0 = 2 steps, >= 4 ms)
     max_contacts: int = 0  # deepest contact points MJX keeps per step (sim.SimOptions.max_contacts; 0 = all)
     # "sequential" (windows in order: one continuous simulation), "parallel" (all windows batched,
     # joined at a penalty: the output jumps at joins), "auto" = sequential
@@ -164,8 +165,8 @@ class Settings:
 PRESETS: dict[str, Settings] = {
     "paper": Settings(),
     "fast": Settings(window_steps=101, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0,
-                     w_root=100.0, w_joint=1.0, w_slide=1000.0, w_smooth=0.1, w_root_vel=10.0, w_jerk=10.0,
-                     w_landmark=100.0, guard_root_m=0.05, guard_rounds=4, target_lowpass=1),
+                     w_root=100.0, w_joint=1.0, w_slide=1000.0, w_smooth=0.1, w_root_vel=10.0, w_jerk=300.0,
+                     w_landmark=300.0, guard_root_m=0.05, guard_rounds=4, target_lowpass=1),
 }
 #: what `diffphy reconstruct`, the studio and the benches use unless told otherwise: the paper's
 #: constants take hours per clip on a CPU, and on the clean accuracy bench "fast" was also the more
