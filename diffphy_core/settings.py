@@ -165,7 +165,7 @@ class Settings:
 PRESETS: dict[str, Settings] = {
     "paper": Settings(),
     "fast": Settings(window_steps=101, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0,
-                     w_root=100.0, w_joint=1.0, w_slide=1000.0, w_smooth=0.1, w_root_vel=10.0, w_jerk=300.0,
+                     w_root=100.0, w_joint=1.0, w_slide=1000.0, w_smooth=0.1, w_root_vel=30.0, w_jerk=300.0,
                      w_landmark=300.0, guard_root_m=0.05, guard_rounds=4, target_lowpass=1),
 }
 #: what `diffphy reconstruct`, the studio and the benches use unless told otherwise: the paper's
