@@ -205,8 +205,7 @@ def sim_options(settings: Settings, plan: WindowPlan) -> SimOptions:
     from . import sim
 
     return sim.SimOptions(dt_s=plan.dt_s, kp=settings.kp, kd=settings.kd, solver_iterations=settings.solver_iterations,
-                          contact=settings.contact, dtype=settings.dtype, max_contacts=settings.max_contacts,
-                          contact_timeconst_s=settings.contact_timeconst_s)
+                          contact=settings.contact, dtype=settings.dtype, max_contacts=settings.max_contacts)
 
 
 class WindowObjective:

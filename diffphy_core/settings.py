@@ -53,7 +53,6 @@ class Settings:
     max_line_search_evals: int = 20  # evaluations without an accepted BFGS step that end a local search
     contact: str = "all"  # capsules that collide with the world: all, lower, feet (body.CONTACT_SETS)
     dtype: str = "float64"  # precision of the simulated rollout (sim.SimOptions.dtype): float64 or float32
-    contact_timeconst_s: float = 0.0  # body-world contact time constant, s (sim.SimOptions; 0 = 2 steps, >= 4 ms)
     max_contacts: int = 0  # deepest contact points MJX keeps per step (sim.SimOptions.max_contacts; 0 = all)
     # "sequential" (windows in order: one continuous simulation), "parallel" (all windows batched,
     # joined at a penalty: the output jumps at joins), "auto" = sequential
@@ -162,6 +161,19 @@ class Settings:
 #:   0.0 / 3.0 %, MPJPE-G 136.3 / 138.7 / 139.0 / 146.7 -> 136.6 / 138.9 / 143.6 / 144.7 mm; held
 #:   out, 4 s of Bandai walk at 60 fps (bench accuracy --fps 60): 13.9 -> 13.9 mm, TV 0.038 -> 0.023
 #:   (kinematics 0.048) (docs/method.md, Losses).
+#: - w_jerk 300 and w_landmark 300 (were 10 and 100), session 22. On clean Bandai walk the TV
+#:   above the kinematics' (0.143 against 0.105) sat in the pelvis, trunk and arms (twice the
+#:   kinematics' third differences, the legs level) and was vertical: 86 % of the excess in the 20
+#:   frames around the foot strikes, where the body left the floor for ~50 ms between one foot's
+#:   push-off and the other's landing. Not kept, that clip, one run each: a contact time constant
+#:   of 30 ms (sim.build_spec's solref, a flag not kept; TV 0.159), kp 500 / kd 10 (0.145), w_landmark 300 alone (0.149,
+#:   11.7 mm), the kinematic root lowered onto the floor where both feet hovered within 2 cm
+#:   (0.156); w_jerk 100 with w_landmark 300: 12.5 mm, TV 0.114. w_jerk 300 with w_landmark 300:
+#:   13.9 mm, TV 0.100; Bandai run 23.5 mm, TV 0.213 (kinematics 0.293); Pose2Sim cam01 99.9 mm
+#:   (kinematics 121.1), but cam04 218.4 mm (kinematics 157.6): its body walked 0.44 m ahead of the
+#:   track, which the fall guard's searches did not bring back.
+#: - w_root_vel 30 (was 10) with them: cam04 153.1 mm, Bandai walk 16.1 mm, TV 0.099 (README,
+#:   Accuracy: the table's rows).
 PRESETS: dict[str, Settings] = {
     "paper": Settings(),
     "fast": Settings(window_steps=101, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0,

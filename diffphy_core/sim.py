@@ -69,9 +69,6 @@ class SimOptions:
     armature: float | None = None  # kg m^2 on every joint axis; None: stable_armature(kp, dt_s)
     friction: float = 0.8
     torsional_friction_m: float = TORSIONAL_FRICTION_M
-    # time constant (s) of the body-world contacts (MuJoCo solref, critically damped); 0: the
-    # stable minimum, two steps and at least 4 ms (build_spec)
-    contact_timeconst_s: float = 0.0
     contact: str = "all"  # which capsules collide with the world: body.CONTACT_SETS
     # MJX only: keep the max_contacts deepest contact points per step (0 = every capsule-world pair,
     # two points per capsule). The constraint rows MJX solves scale with it; MuJoCo C ignores it, so
@@ -132,7 +129,7 @@ def build_spec(body: BodyShape, scene: Scene, options: SimOptions) -> mujoco.MjS
     # overlaps itself and self-collision made steps 4x slower in MJX (docs/ARCHITECTURE.md)
     # contact time constant at MuJoCo's stable minimum (2 steps, >= 4 ms): the default 20 ms lets an
     # impact sink 2-3 cm into the ground, 4 ms about 1 cm
-    solref = [max(2 * options.dt_s, 0.004, options.contact_timeconst_s), 1.0]
+    solref = [max(2 * options.dt_s, 0.004), 1.0]
     world = dict(contype=0, conaffinity=1, solref=solref,
                  **world_contact(scene.friction, options.torsional_friction_m))
     spec.worldbody.add_geom(name="ground", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[50, 50, 0.1],

@@ -18,8 +18,6 @@ POSITIVE = {"window_steps": "window-steps", "basin_steps": "basin-steps", "itera
 BATCHING = {"basin_candidates": "basin-candidates", "line_search_trials": "line-search-trials"}
 #: the fall guard and the PD targets' low-pass (>= 0; 0 = off)
 OFF_AT_ZERO = {"guard_root_m": "guard-root-m", "guard_rounds": "guard-rounds", "target_lowpass": "target-lowpass"}
-#: the contacts' time constant (>= 0; 0 = the stable minimum, sim.build_spec)
-MINIMUM_AT_ZERO = {"contact_timeconst_s": "contact-timeconst"}
 #: loss weights (>= 0)
 WEIGHTS = {"w_root": "w-root", "w_joint": "w-joint", "w_image": "w-image", "w_limit": "w-limit",
            "w_slide": "w-slide", "w_smooth": "w-smooth", "w_jerk": "w-jerk",
@@ -47,9 +45,6 @@ def add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--solver-iterations", type=int,
                    help=f"Newton iterations of the contact solver per step, at most (default {paper.solver_iterations}; "
                         "the gradient through it is exact once it converges)")
-    p.add_argument("--contact-timeconst", dest="contact_timeconst_s", type=float,
-                   help="time constant of the body's contacts with ground and boxes, seconds (default 0: two "
-                        "simulation steps, at least 4 ms)")
     p.add_argument("--kp", type=float, help=f"PD stiffness, N m / rad (paper {paper.kp:g})")
     p.add_argument("--kd", type=float, help=f"PD damping, N m s / rad (paper {paper.kd:g})")
     for field, flag in WEIGHTS.items():
@@ -103,7 +98,7 @@ def settings_from(args: argparse.Namespace) -> Settings:
             raise InputError("<command line>", f"--{WEIGHTS[name]} must be 0 or more, found {v}.",
                              "pass a non-negative weight.", name)
     given.update({k: v for k, v in weights.items() if v is not None})
-    for flags, zero in ((BATCHING, "auto"), (OFF_AT_ZERO, "off"), (MINIMUM_AT_ZERO, "the minimum")):
+    for flags, zero in ((BATCHING, "auto"), (OFF_AT_ZERO, "off")):
         for name, flag in flags.items():
             v = getattr(args, name, None)
             if v is not None and v < 0:
