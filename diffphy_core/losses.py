@@ -157,24 +157,42 @@ def landmark_loss(landmarks_sim_m: ArrayLike, landmarks_kin_m: ArrayLike, frame_
     return jnp.sum(d2 * w) / jnp.maximum(jnp.sum(w), 1.0)
 
 
+def reference_lag(frame_dt_s: float | None) -> int:
+    """Frames between the samples that L_v differences: the whole number of frames nearest to
+    REFERENCE_FRAME_DT_S (1 at 30 fps and below 45 fps, 2 at 60 fps; at least 1)."""
+    if frame_dt_s is None:
+        return 1
+    return max(1, int(round(REFERENCE_FRAME_DT_S / float(frame_dt_s))))
+
+
 def jerk_loss(landmarks_m: ArrayLike, prev_landmarks_m: ArrayLike | None = None, prev_weight: ArrayLike = 0.0,
               frame_dt_s: float | None = None) -> jax.Array:
-    """L_v: mean over frames of sum_k |a_{t+1} - a_t|^2 (m^2), a the second difference per frame of
-    the landmarks (F, L, 3): the squared counterpart of the TV metric, so a window can trade a
-    little tracking for a motion that does not shake.
+    """L_v: mean over frames of sum_k |a_{t+h} - a_t|^2 (m^2), a_t = x_{t+2h} - 2 x_{t+h} + x_t the
+    second difference of the landmarks (F, L, 3) over h frames, h = reference_lag(frame_dt_s) (1
+    at 30 fps, 2 at 60): the squared counterpart of the TV metric, so a window can trade a little
+    tracking for a motion that does not shake.
 
-    prev_landmarks_m (2, L, 3): the two frames before the first, already simulated; with
-    prev_weight 1 the two jerk terms that reach back into them count too (a window's jerk across
-    its join with its predecessor), with 0 the loss is that of the window's frames alone.
-    frame_dt_s (s): as in slide_loss."""
+    Differences over the reference spacing make an impact cost the same at any frame rate. Taken
+    over single frames and rescaled (rate_scale), they only did for smooth motion: a step in
+    acceleration has a third difference of Δa dt^2 in one term, so at 60 fps each foot strike cost
+    4 times its 30 fps price, and with session 22's weight the 60 fps walk lost its track. What is
+    left of the spacing's ratio to the reference (25 fps: h = 1, ratio 0.83) is rescaled.
+
+    prev_landmarks_m (P, L, 3): frames before the first, already simulated; with prev_weight 1 the
+    jerk terms that reach back into them count too (a window's jerk across its join with its
+    predecessor), with 0 the loss is that of the window's frames alone. frame_dt_s (s): as in
+    slide_loss."""
+    h = reference_lag(frame_dt_s)
     if prev_landmarks_m is None:
-        x, w = landmarks_m, jnp.ones(landmarks_m.shape[0] - 3)
+        x, n_prev = landmarks_m, 0
     else:
-        x = jnp.concatenate([prev_landmarks_m, landmarks_m], 0)
-        w = jnp.concatenate([jnp.full(2, prev_weight), jnp.ones(landmarks_m.shape[0] - 3)])
-    a = x[2:] - 2 * x[1:-1] + x[:-2]
-    d = a[1:] - a[:-1]
-    return _at_reference_rate(jnp.sum(w * jnp.sum(d * d, axis=(-1, -2))) / jnp.sum(w), frame_dt_s, 3)
+        x, n_prev = jnp.concatenate([prev_landmarks_m, landmarks_m], 0), prev_landmarks_m.shape[0]
+    n_terms = x.shape[0] - 3 * h
+    w = jnp.concatenate([jnp.full(min(n_prev, n_terms), prev_weight), jnp.ones(n_terms - min(n_prev, n_terms))])
+    a = x[2 * h:] - 2 * x[h:-h] + x[:-2 * h]
+    d = a[h:] - a[:-h]
+    return _at_reference_rate(jnp.sum(w * jnp.sum(d * d, axis=(-1, -2))) / jnp.sum(w), None if frame_dt_s is None
+                              else h * frame_dt_s, 3)
 
 
 def total_loss(terms: dict[str, jax.Array], w: LossWeights) -> jax.Array:

@@ -88,6 +88,27 @@ def test_jerk_loss_hand_case_and_across_a_join():
     assert np.isclose(float(losses.jerk_loss(window, before, 1.0)), float(losses.jerk_loss(jnp.asarray(y))))
 
 
+def test_an_impact_costs_the_same_jerk_at_30_and_60_fps():
+    """A step in acceleration (a foot strike: still, then 3 m/s^2 from t = 1 s), sampled at 30 and
+    at 60 fps. L_v differences over the reference spacing (two frames at 60 fps), so the two
+    rates agree to the share of terms that see the step (10 %); single-frame third differences,
+    rescaled by rate_scale as smooth motion is, made it cost twice as much at 60 fps."""
+    def strike(fps):
+        t = np.arange(int(round(2.0 * fps)) + 1) / fps
+        x = np.zeros((t.size, 1, 3))
+        x[:, 0, 2] = np.where(t >= 1.0, 0.5 * 3.0 * (t - 1.0) ** 2, 0.0)  # m
+        return x
+
+    at30 = float(losses.jerk_loss(jnp.asarray(strike(30.0)), frame_dt_s=1.0 / 30.0))
+    at60 = float(losses.jerk_loss(jnp.asarray(strike(60.0)), frame_dt_s=1.0 / 60.0))
+    assert losses.reference_lag(1.0 / 60.0) == 2 and losses.reference_lag(1.0 / 30.0) == 1
+    np.testing.assert_allclose(at60, at30, rtol=0.15)
+    x = strike(60.0)
+    a = x[2:] - 2 * x[1:-1] + x[:-2]
+    single_frame = float(np.mean(np.sum((a[1:] - a[:-1]) ** 2, axis=(-1, -2)))) * losses.rate_scale(1.0 / 60.0, 3)
+    assert single_frame > 1.7 * at30
+
+
 def test_difference_terms_mean_the_same_at_any_frame_rate():
     """One smooth motion sampled at 30 and at 60 fps: L_v (a cubic, constant third differences),
     L_a (a quadratic, constant second differences) and L_s (a foot on the floor sliding at a
