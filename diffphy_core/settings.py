@@ -172,8 +172,9 @@ class Settings:
 #:   13.9 mm, TV 0.100; Bandai run 23.5 mm, TV 0.213 (kinematics 0.293); Pose2Sim cam01 99.9 mm
 #:   (kinematics 121.1), but cam04 218.4 mm (kinematics 157.6): its body walked 0.44 m ahead of the
 #:   track, which the fall guard's searches did not bring back.
-#: - w_root_vel 30 (was 10) with them: cam04 153.1 mm, Bandai walk 16.1 mm, TV 0.099 (README,
-#:   Accuracy: the table's rows).
+#: - w_root_vel 30 (was 10) with them: cam04 153.1 mm, Bandai walk 16.1 mm, TV 0.099. Then L_v
+#:   over the reference spacing (losses.reference_lag; 60 fps only): Pose2Sim cam01-04 123.5 /
+#:   134.1 / 141.7 / 138.8 mm, Bandai walk at 60 fps 48.3 -> 14.6 mm (README, Accuracy).
 PRESETS: dict[str, Settings] = {
     "paper": Settings(),
     "fast": Settings(window_steps=101, sim_dt_s=0.005, basin_steps=2, iterations=15, kp=1000.0, kd=20.0,
