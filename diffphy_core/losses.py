@@ -175,8 +175,9 @@ def jerk_loss(landmarks_m: ArrayLike, prev_landmarks_m: ArrayLike | None = None,
     Differences over the reference spacing make an impact cost the same at any frame rate. Taken
     over single frames and rescaled (rate_scale), they only did for smooth motion: a step in
     acceleration has a third difference of Δa dt^2 in one term, so at 60 fps each foot strike cost
-    4 times its 30 fps price, and with session 22's weight the 60 fps walk lost its track. What is
-    left of the spacing's ratio to the reference (25 fps: h = 1, ratio 0.83) is rescaled.
+    twice its 30 fps price (four times at 120), and with session 22's weight the 60 fps walk lost
+    its track. What is left of the spacing's ratio to the reference (25 fps: h = 1, ratio 0.83) is
+    rescaled.
 
     prev_landmarks_m (P, L, 3): frames before the first, already simulated; with prev_weight 1 the
     jerk terms that reach back into them count too (a window's jerk across its join with its
@@ -188,11 +189,12 @@ def jerk_loss(landmarks_m: ArrayLike, prev_landmarks_m: ArrayLike | None = None,
     else:
         x, n_prev = jnp.concatenate([prev_landmarks_m, landmarks_m], 0), prev_landmarks_m.shape[0]
     n_terms = x.shape[0] - 3 * h
-    w = jnp.concatenate([jnp.full(min(n_prev, n_terms), prev_weight), jnp.ones(n_terms - min(n_prev, n_terms))])
+    n_back = min(n_prev, n_terms)  # terms that start in the frames before the window
+    w = jnp.concatenate([jnp.full(n_back, prev_weight), jnp.ones(n_terms - n_back)])
     a = x[2 * h:] - 2 * x[h:-h] + x[:-2 * h]
     d = a[h:] - a[:-h]
-    return _at_reference_rate(jnp.sum(w * jnp.sum(d * d, axis=(-1, -2))) / jnp.sum(w), None if frame_dt_s is None
-                              else h * frame_dt_s, 3)
+    spacing_s = None if frame_dt_s is None else h * frame_dt_s
+    return _at_reference_rate(jnp.sum(w * jnp.sum(d * d, axis=(-1, -2))) / jnp.sum(w), spacing_s, 3)
 
 
 def total_loss(terms: dict[str, jax.Array], w: LossWeights) -> jax.Array:

@@ -166,9 +166,9 @@ class Settings:
 #:   kinematics' third differences, the legs level) and was vertical: 86 % of the excess in the 20
 #:   frames around the foot strikes, where the body left the floor for ~50 ms between one foot's
 #:   push-off and the other's landing. Not kept, that clip, one run each: a contact time constant
-#:   of 30 ms (sim.build_spec's solref, a flag not kept; TV 0.159), kp 500 / kd 10 (0.145), w_landmark 300 alone (0.149,
-#:   11.7 mm), the kinematic root lowered onto the floor where both feet hovered within 2 cm
-#:   (0.156); w_jerk 100 with w_landmark 300: 12.5 mm, TV 0.114. w_jerk 300 with w_landmark 300:
+#:   of 30 ms (sim.build_spec's solref, a flag not kept; TV 0.159), kp 500 / kd 10 (0.145),
+#:   w_landmark 300 alone (0.149, 11.7 mm), the kinematic root lowered onto the floor where both
+#:   feet hovered within 2 cm (0.156); w_jerk 100 with w_landmark 300: 12.5 mm, TV 0.114. w_jerk 300 with w_landmark 300:
 #:   13.9 mm, TV 0.100; Bandai run 23.5 mm, TV 0.213 (kinematics 0.293); Pose2Sim cam01 99.9 mm
 #:   (kinematics 121.1), but cam04 218.4 mm (kinematics 157.6): its body walked 0.44 m ahead of the
 #:   track, which the fall guard's searches did not bring back.
