@@ -142,14 +142,10 @@ class WindowKernel:
         """The ModelConstants of a model of this structure and its setup; None if the structure differs."""
         import jax
         import jax.numpy as jnp
-        from mujoco import mjx
 
         from . import sim
 
-        mx = mjx.put_model(model)
-        # MJX keeps geom bounding radii for height fields as static (trace-time) data; with no height
-        # field they are never read, and taking the template's keeps the program the same
-        mx = mx.replace(_impl=mx._impl.replace(geom_rbound_hfield=self.rollout.mx._impl.geom_rbound_hfield))
+        mx = sim.put_model(model)  # static data canonical: one program for every body
         if np.dtype(self.options.dtype) != np.float64:
             mx = sim._cast_floats(mx, np.dtype(self.options.dtype))
         if jax.tree_util.tree_structure(mx) != self.treedef:

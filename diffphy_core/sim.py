@@ -194,6 +194,24 @@ def _cast_floats(tree, dtype):
     return jax.tree_util.tree_map(cast, tree)
 
 
+def put_model(model: mujoco.MjModel):
+    """mjx.put_model, with the one piece of static (trace-time) data that differs between two
+    bodies of the same structure set to a canonical value: MJX keeps the geoms' bounding radii for
+    height fields (geom_rbound_hfield) as static data, and a model without height fields never
+    reads them. Left as they were, every new body gave another traced program (the same compiled
+    code) and another disk-cache key (traced_cache): a new clip's first evaluation took 36 s on
+    one H100 against 10 s for a clip seen before, and 22 s against 4 s on the 2-core CPU with
+    the trace cache on (README, Speed)."""
+    from mujoco import mjx
+
+    mx = mjx.put_model(model)
+    impl = getattr(mx, "_impl", None)
+    if model.nhfield == 0 and impl is not None and hasattr(impl, "geom_rbound_hfield"):
+        canonical = np.zeros_like(np.asarray(impl.geom_rbound_hfield))
+        mx = mx.replace(_impl=impl.replace(geom_rbound_hfield=canonical))
+    return mx
+
+
 class MjxRollout:
     """Jit-able PD rollout on MJX. Build once per (model, options); call `rollout` inside jit.
 
@@ -222,7 +240,7 @@ class MjxRollout:
             raise ValueError(f"SimOptions.solver_gradient: {options.solver_gradient!r} is not one of "
                              f"{', '.join(mjx_solver.GRADIENTS)}")
         mjx_solver.install(options.solver_iterations, self._loop, options.solver_gradient)
-        self.mx = mjx.put_model(model)
+        self.mx = put_model(model)
         self._dtype = np.dtype(options.dtype)
         if self._dtype != np.float64:
             self.mx = _cast_floats(self.mx, self._dtype)

@@ -86,3 +86,24 @@ def test_off_writes_nothing_and_a_bad_mode_names_the_variable(cache_on, monkeypa
     monkeypatch.setenv("DIFFPHY_TRACE_CACHE", "sometimes")
     with pytest.raises(ValueError, match="DIFFPHY_TRACE_CACHE"):
         traced_cache.enabled()
+
+
+def test_two_bodies_of_one_structure_share_one_program_key():
+    """Bodies 1.6 m / 55 kg and 1.9 m / 90 kg: their MJX models differ in static (trace-time) data
+    that MJX reads only for height fields; sim.put_model sets it to one value, so both clips reach
+    the same traced program (one disk-cache file, not one per clip). The raw models' keys differ,
+    which is what made every new clip trace and load its program again."""
+    from mujoco import mjx
+
+    from diffphy_core import body as body_mod
+    from diffphy_core import sim
+    from diffphy_core.scene import Scene
+
+    models = [sim.build_model(body_mod.make_body(h, m), Scene()) for h, m in ((1.6, 55.0), (1.9, 90.0))]
+    raw = [traced_cache.program_key(("k",), (mjx.put_model(m),)) for m in models]
+    canonical = [traced_cache.program_key(("k",), (sim.put_model(m),)) for m in models]
+    assert raw[0] != raw[1]
+    assert canonical[0] == canonical[1]
+    # the numbers that do differ are arguments, not static data
+    a, b = (sim.put_model(m) for m in models)
+    assert not np.allclose(np.asarray(a.body_mass), np.asarray(b.body_mass))
