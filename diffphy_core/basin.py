@@ -103,12 +103,15 @@ class Evaluator:
     g is not finite (a NaN rollout) comes back as f = 1e12, g = 0, so the line search backs off.
     grad_mask (n,) zeroes gradient entries of fixed variables. Keeps the lowest point seen (best_f,
     best_x, its frames, and its aux when the call that found it returned one) and calls
-    on_best(self) on each new lowest."""
+    on_best(self) on each new lowest. Counts the points evaluated (evaluations) and the calls made
+    for them (calls: one per batch, whatever its rows): a GPU's time goes by calls, a CPU's by
+    points."""
 
     def __init__(self, single, rows, M: int, cancel=None, on_best=None, grad_mask=None):
         self.single, self.rows, self.M = single, rows, M
         self.cancel, self.on_best, self.grad_mask = cancel, on_best, grad_mask
         self.evaluations = 0
+        self.calls = 0
         self.best_f, self.best_x, self.best_frames, self.best_aux = math.inf, None, None, None
 
     def __call__(self, X: np.ndarray):
@@ -131,6 +134,7 @@ class Evaluator:
             aux_rows = out[3] if len(out) > 3 else None
             AUX = [None] * m
         self.evaluations += m
+        self.calls += 1
         for i in range(m):
             if not (np.isfinite(F[i]) and np.all(np.isfinite(G[i]))):
                 F[i], G[i] = 1e12, 0.0

@@ -278,6 +278,8 @@ def _solve_window(obj: WindowObjective, setup, settings: Settings, plan: WindowP
             basin.basin_hopping(ev, ev.best_x, guard_round, rng, perturb, on_step)
     except Cancelled:
         cancelled = True
+    stitch.evaluations += ev.evaluations
+    stitch.objective_calls += ev.calls
     best_f, best_aux = ev.best_f, ev.best_aux
     if best_aux is None:
         # cancelled before the first evaluation: simulate the start point (a search keeps its

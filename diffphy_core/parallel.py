@@ -154,6 +154,7 @@ def optimize_parallel(setup: Setup, settings: Settings, progress: Callable[[Prog
     except Cancelled:
         cancelled = True
     best_f = ev.best_f
+    stitch.evaluations, stitch.objective_calls = ev.evaluations, ev.calls
     X = (ev.best_x if ev.best_x is not None else np.zeros(W * n)).reshape(W, n)
 
     # replay: soft joins keep each window's optimised start; continuous joins start window k from

@@ -334,6 +334,9 @@ def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_
                   # soft joins: how far (mm) each window's start moved off its predecessor's state
                   "join_jumps_mm": [round(1e3 * float(j), 1) for j in out.join_jumps_m],
                   "guarded_windows": [int(w) for w in out.guarded_windows],
+                  # the search's work: points evaluated and calls made for them (a batched call of
+                  # several rows counts once; README, Speed)
+                  "evaluations": int(out.evaluations), "objective_calls": int(out.objective_calls),
                   # frames whose sides prepare exchanged back (side_swaps): metrics.report compares
                   # their 2D with the estimates' keypoints exchanged the same way
                   "swapped_frames": [] if setup.swapped_frames is None else np.flatnonzero(setup.swapped_frames).tolist(),

@@ -194,7 +194,7 @@ def _cast_floats(tree, dtype):
     return jax.tree_util.tree_map(cast, tree)
 
 
-def put_model(model: mujoco.MjModel):
+def put_model(model: mujoco.MjModel) -> mjx.Model:
     """mjx.put_model, with the one piece of static (trace-time) data that differs between two
     bodies of the same structure set to a canonical value: MJX keeps the geoms' bounding radii for
     height fields (geom_rbound_hfield) as static data, and a model without height fields never

@@ -46,6 +46,8 @@ class OptimizeResult:
     join_jumps_m: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))  # (W_done,) m, root jump at each window's start (0 unless soft)
     frames_done: int = 0  # frames [0, frames_done) are optimised
     guarded_windows: list[int] = dataclasses.field(default_factory=list)  # windows the fall guard searched again
+    evaluations: int = 0  # points the objective was evaluated at, all windows of this process
+    objective_calls: int = 0  # calls to the objective for them (a batched call counts once)
 
 
 @dataclasses.dataclass
@@ -109,6 +111,8 @@ class Stitcher:
         self.history: list[float] = []  # best loss after each local-search round
         self.jumps: list[float] = []  # m, root distance of each window's start from its predecessor's state there
         self.guarded: set[int] = set()  # windows the fall guard searched again
+        self.evaluations = 0  # objective points and calls of the windows solved here (basin.Evaluator)
+        self.objective_calls = 0
         self.last_stop = -1  # last frame kept (-1: none)
 
     @classmethod
@@ -187,4 +191,5 @@ class Stitcher:
             targets_steps=np.concatenate(self.step_u) if have else np.zeros((0, 16, 3)),
             loss_history=np.asarray(self.history), cancelled=cancelled, nonfinite=nonfinite,
             join_jumps_m=np.asarray(self.jumps), frames_done=self.last_stop + 1 if have else 0,
-            guarded_windows=sorted(self.guarded))
+            guarded_windows=sorted(self.guarded), evaluations=self.evaluations,
+            objective_calls=self.objective_calls)

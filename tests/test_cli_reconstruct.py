@@ -25,6 +25,10 @@ def test_reconstruct_writes_result_and_metrics(demo_dir, tmp_path, tiny_objectiv
     assert res.settings["window_frames"] == 6 and res.settings["basin_steps"] == 1
     printed = capsys.readouterr()
     assert "wrote" in printed.out
+    # the search's work, as the result stores it (a call evaluates one point or more)
+    n, calls = res.settings["evaluations"], res.settings["objective_calls"]
+    assert 0 < calls <= n
+    assert f"{n} points evaluated in {calls} calls" in printed.out
     # the demo's rendered video has no vertical lines: the feet set the ground, and both say so
     assert rep["ground_from"] == "feet" and "ground: tilt and height from the feet" in printed.err
 

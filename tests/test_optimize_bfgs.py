@@ -170,4 +170,4 @@ def test_batched_evaluator_keeps_the_best_rows_own_rollout():
     np.testing.assert_allclose(ev.best_frames, [1.0])
     ev(np.array([[1.0, 1.1]]))  # a lower point replaces it
     np.testing.assert_allclose(ev.best_aux[0], [10.0, 11.0])
-    assert ev.evaluations == 3
+    assert ev.evaluations == 3 and ev.calls == 2

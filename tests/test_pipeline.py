@@ -329,3 +329,40 @@ def test_pd_targets_are_the_whole_target_low_passed(demo_setup, tiny_settings, t
     whole, offset_only = steps(binomial(kin + offsets)), steps(kin + binomial(offsets))
     np.testing.assert_allclose(u, whole, atol=1e-9)
     assert np.abs(whole - offset_only).max() > 1e-3
+
+
+class _CountingObjective:
+    """A WindowObjective that counts the calls and the points that reach it."""
+
+    def __init__(self, obj):
+        self._obj, self.calls, self.points = obj, 0, 0
+
+    def __getattr__(self, name):
+        return getattr(self._obj, name)
+
+    def value_and_grad(self, x, args):
+        self.calls += 1
+        self.points += 1
+        return self._obj.value_and_grad(x, args)
+
+    def value_and_grad_rows(self, X, args, with_aux=False):
+        self.calls += 1
+        self.points += len(X)
+        return self._obj.value_and_grad_rows(X, args, with_aux)
+
+
+def test_the_result_counts_the_searchs_points_and_calls(demo_setup, tiny_settings, tiny_objective):
+    """settings["evaluations"] and ["objective_calls"] of a result are the points and calls that
+    reached the objective, counted at the objective; with two basins and two trial steps batched
+    (the batched test above's program), fewer calls than points."""
+    from diffphy_core import optimize
+
+    for s in (tiny_settings, dataclasses.replace(tiny_settings, basin_candidates=2, line_search_trials=2)):
+        counted = _CountingObjective(tiny_objective)
+        out = optimize.optimize(demo_setup, s, objective=counted)
+        assert out.objective_calls == counted.calls > 0
+        if s.basin_candidates == 2:
+            # padded rows count as computed, not as evaluated points
+            assert out.evaluations <= counted.points and out.objective_calls < out.evaluations
+        else:
+            assert out.evaluations == counted.points == counted.calls

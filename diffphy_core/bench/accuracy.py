@@ -129,6 +129,8 @@ def reconstruct_and_score(est: KinematicEstimates, settings: Settings, estimates
         res.save(result_path)
     rep = metrics.report(res, estimates=estimates_2d, reference=reference)
     rep["first_evaluation_s"] = seen["first_s"]
+    rep["evaluations"] = res.settings.get("evaluations")
+    rep["objective_calls"] = res.settings.get("objective_calls")
     rep["ground_from"] = setup.ground_from
     rep["swapped_frames"] = int(np.sum(setup.swapped_frames))  # sides exchanged back (side_swaps)
     return rep, res.scene, time.perf_counter() - t0
@@ -149,6 +151,9 @@ def write_and_print(out: dict, json_path: Path | str | None, title: str) -> None
 
     print(title)
     print(metrics.format_table(out))
+    if out.get("objective_calls"):
+        print(f"search: {out['evaluations']} points evaluated in {out['objective_calls']} calls, "
+              f"the first done at {out.get('first_evaluation_s') or 0.0:.1f} s")
     if json_path is not None:
         write_json(json_path, out)
         print(f"wrote {json_path}")

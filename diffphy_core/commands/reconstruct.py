@@ -120,5 +120,8 @@ def run(args: argparse.Namespace) -> int:
     rep["swapped_frames"] = res.settings.get("swapped_frames", [])
     (out / "metrics.json").write_text(json.dumps(rep, indent=2))
     print(metrics.format_table(rep) if hasattr(metrics, "format_table") else json.dumps(rep, indent=2))
-    print(f"wrote {out / 'result.npz'} and {out / 'metrics.json'} ({rep['wall_s']:.1f}s)")
+    # the search's work in this process (a resumed run counts the windows it solved)
+    work = (f"; {res.settings['evaluations']} points evaluated in {res.settings['objective_calls']} calls"
+            if res.settings.get("objective_calls") else "")
+    print(f"wrote {out / 'result.npz'} and {out / 'metrics.json'} ({rep['wall_s']:.1f}s{work})")
     return 0
