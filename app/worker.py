@@ -169,7 +169,10 @@ class ReconstructWorker:
             if error:
                 s.error, s.message = error, "failed: " + error
             else:
-                s.message = "; ".join([("cancelled" if s.cancelled else "done") + f" in {elapsed:.1f} s"] + notes)
+                # the search's work beside the time, as `diffphy reconstruct` prints it
+                work = (f" ({rs['evaluations']} points evaluated in {rs['objective_calls']} calls)"
+                        if isinstance(rs, dict) and rs.get("objective_calls") else "")
+                s.message = "; ".join([("cancelled" if s.cancelled else "done") + f" in {elapsed:.1f} s{work}"] + notes)
         try:
             self._on_done(result, error)
         except Exception:  # a failure to show or save the result must not leave the run "running"

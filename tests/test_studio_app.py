@@ -981,3 +981,20 @@ def test_the_project_keeps_its_ground_truth_until_the_inputs_change(tmp_path):
     again.set_inputs(estimates_path=other / "estimates.npz")
     assert again.reference_name is None and again.load_reference() is None
     assert Session.open(tmp_path / "proj").reference_name is None
+
+
+def test_a_finished_run_says_how_much_search_it_took(monkeypatch):
+    """The worker's status after a run: its time and, as `diffphy reconstruct` prints them, the
+    points the search evaluated and the calls made for them, read from the result's settings."""
+    from diffphy_core import pipeline
+
+    class Result:
+        settings = {"cancelled": False, "evaluations": 120, "objective_calls": 31}
+
+    monkeypatch.setattr(pipeline, "reconstruct", lambda *a, **k: Result())
+    monkeypatch.setattr(pipeline, "continuity_warning", lambda result: "")
+    w = worker.ReconstructWorker(RunStatus(), threading.RLock(), lambda q: None, lambda r, e: None)
+    assert w.start(worker.RunRequest(est=None, scene=None, body=None, settings={}))
+    w.join(10)
+    assert not w.status.running and w.status.message.startswith("done in ")
+    assert "(120 points evaluated in 31 calls)" in w.status.message
