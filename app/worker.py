@@ -14,6 +14,7 @@ from typing import Callable
 
 import numpy as np
 
+from diffphy_core import basin
 from diffphy_core.errors import DiffPhyError
 
 from .state import RunStatus
@@ -170,9 +171,9 @@ class ReconstructWorker:
                 s.error, s.message = error, "failed: " + error
             else:
                 # the search's work beside the time, as `diffphy reconstruct` prints it
-                work = (f" ({rs['evaluations']} points evaluated in {rs['objective_calls']} calls)"
-                        if isinstance(rs, dict) and rs.get("objective_calls") else "")
-                s.message = "; ".join([("cancelled" if s.cancelled else "done") + f" in {elapsed:.1f} s{work}"] + notes)
+                work = basin.search_work(rs) if isinstance(rs, dict) else ""
+                s.message = "; ".join([("cancelled" if s.cancelled else "done") + f" in {elapsed:.1f} s"
+                                       + (f" ({work})" if work else "")] + notes)
         try:
             self._on_done(result, error)
         except Exception:  # a failure to show or save the result must not leave the run "running"

@@ -12,7 +12,7 @@ basin_steps = K takes one round.
 from __future__ import annotations
 
 import math
-from typing import Callable, Protocol
+from typing import Callable, Mapping, Protocol
 
 import numpy as np
 
@@ -92,6 +92,14 @@ def _row(tree, i: int):
     import jax
 
     return jax.tree_util.tree_map(lambda a: a[i], tree)
+
+
+def search_work(counts: Mapping | None) -> str:
+    """'N points evaluated in M calls' from a mapping with the Evaluator's counts under
+    "evaluations" and "objective_calls" (a result's settings, a bench report); "" without calls.
+    The one wording of the CLI, the benches and the studio."""
+    calls = (counts or {}).get("objective_calls")
+    return f"{counts['evaluations']} points evaluated in {calls} calls" if calls else ""
 
 
 class Evaluator:

@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .. import ground, metrics
+from .. import basin, ground, metrics
 from ..errors import DiffPhyError, InputError
 
 if TYPE_CHECKING:
@@ -151,9 +151,9 @@ def write_and_print(out: dict, json_path: Path | str | None, title: str) -> None
 
     print(title)
     print(metrics.format_table(out))
-    if out.get("objective_calls"):
-        print(f"search: {out['evaluations']} points evaluated in {out['objective_calls']} calls, "
-              f"the first done at {out.get('first_evaluation_s') or 0.0:.1f} s")
+    work = basin.search_work(out)
+    if work:
+        print(f"search: {work}, the first done at {out.get('first_evaluation_s') or 0.0:.1f} s")
     if json_path is not None:
         write_json(json_path, out)
         print(f"wrote {json_path}")

@@ -53,8 +53,8 @@ class TerminalProgress:
 
 
 def run(args: argparse.Namespace) -> int:
+    from .. import basin, metrics, pipeline, placement, plausibility
     from .. import estimates as est_mod
-    from .. import metrics, pipeline, placement, plausibility
     from ..body import body_from_estimates
 
     if args.device == "cpu":
@@ -121,7 +121,6 @@ def run(args: argparse.Namespace) -> int:
     (out / "metrics.json").write_text(json.dumps(rep, indent=2))
     print(metrics.format_table(rep) if hasattr(metrics, "format_table") else json.dumps(rep, indent=2))
     # the search's work in this process (a resumed run counts the windows it solved)
-    work = (f"; {res.settings['evaluations']} points evaluated in {res.settings['objective_calls']} calls"
-            if res.settings.get("objective_calls") else "")
-    print(f"wrote {out / 'result.npz'} and {out / 'metrics.json'} ({rep['wall_s']:.1f}s{work})")
+    work = basin.search_work(res.settings)
+    print(f"wrote {out / 'result.npz'} and {out / 'metrics.json'} ({rep['wall_s']:.1f}s{'; ' + work if work else ''})")
     return 0
