@@ -172,8 +172,9 @@ class ReconstructWorker:
             else:
                 # the search's work beside the time, as `diffphy reconstruct` prints it
                 work = basin.search_work(rs) if isinstance(rs, dict) else ""
+                windows = basin.window_work_line(rs) if isinstance(rs, dict) else ""
                 s.message = "; ".join([("cancelled" if s.cancelled else "done") + f" in {elapsed:.1f} s"
-                                       + (f" ({work})" if work else "")] + notes)
+                                       + (f" ({work})" if work else "")] + ([windows] if windows else []) + notes)
         try:
             self._on_done(result, error)
         except Exception:  # a failure to show or save the result must not leave the run "running"

@@ -102,6 +102,23 @@ def search_work(counts: Mapping | None) -> str:
     return f"{counts['evaluations']} points evaluated in {calls} calls" if calls else ""
 
 
+def window_work_line(counts: Mapping | None) -> str:
+    """'windows: 12 in 3.9-5.6 s (median 4.6 s), 15-24 calls each (median 17); fall guard: windows
+    4, 8 searched again' (numbered from 1, as the progress lines count them) from a mapping with "window_work" (rows of window, seconds, calls, as a
+    result's settings keep them) and "guarded_windows"; "" without window rows. The one wording
+    of the CLI and the benches."""
+    rows = (counts or {}).get("window_work") or []
+    if not rows:
+        return ""
+    s = np.array([r["seconds"] for r in rows], np.float64)
+    c = np.array([r["calls"] for r in rows])
+    line = (f"windows: {len(rows)} in {s.min():.1f}-{s.max():.1f} s (median {np.median(s):.1f} s), "
+            f"{c.min()}-{c.max()} calls each (median {np.median(c):g})")
+    guarded = (counts or {}).get("guarded_windows") or []
+    return line + (f"; fall guard: window{'s' if len(guarded) > 1 else ''} {', '.join(str(w + 1) for w in guarded)} "
+                   "searched again" if guarded else "; fall guard: none searched again")
+
+
 class Evaluator:
     """The objective as basin_hopping calls it.
 

@@ -223,6 +223,7 @@ def _solve_window(obj: WindowObjective, setup, settings: Settings, plan: WindowP
     window's start, its best x)), then keep its frames up to the next window's start in stitch.
     Returns (its best point, cancelled, nonfinite); a non-finite window keeps nothing."""
     start = plan.starts[wi]
+    t_window = time.time()
     rng = np.random.default_rng([settings.seed, wi])
     soft = wi > 0 and settings.join == "soft"
     free = wi == 0 or soft
@@ -280,6 +281,7 @@ def _solve_window(obj: WindowObjective, setup, settings: Settings, plan: WindowP
         cancelled = True
     stitch.evaluations += ev.evaluations
     stitch.objective_calls += ev.calls
+    stitch.window_work.append((wi, time.time() - t_window, ev.calls))
     best_f, best_aux = ev.best_f, ev.best_aux
     if best_aux is None:
         # cancelled before the first evaluation: simulate the start point (a search keeps its

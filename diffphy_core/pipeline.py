@@ -337,6 +337,9 @@ def reconstruct(est: KinematicEstimates, scene: Scene | None = None, body: body_
                   # the search's work: points evaluated and calls made for them (a batched call of
                   # several rows counts once; README, Speed)
                   "evaluations": int(out.evaluations), "objective_calls": int(out.objective_calls),
+                  # where the time went, window by window (basin.window_work_line)
+                  "window_work": [{"window": int(w), "seconds": round(float(s), 3), "calls": int(c)}
+                                  for w, s, c in out.window_work],
                   # frames whose sides prepare exchanged back (side_swaps): metrics.report compares
                   # their 2D with the estimates' keypoints exchanged the same way
                   "swapped_frames": [] if setup.swapped_frames is None else np.flatnonzero(setup.swapped_frames).tolist(),

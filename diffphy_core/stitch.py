@@ -48,6 +48,9 @@ class OptimizeResult:
     guarded_windows: list[int] = dataclasses.field(default_factory=list)  # windows the fall guard searched again
     evaluations: int = 0  # points the objective was evaluated at, all windows of this process
     objective_calls: int = 0  # calls to the objective for them (a batched call counts once)
+    #: per window solved in this process, in order: (window index, wall seconds, objective calls);
+    #: empty in parallel mode, whose windows share one search
+    window_work: list[tuple[int, float, int]] = dataclasses.field(default_factory=list)
 
 
 @dataclasses.dataclass
@@ -113,6 +116,7 @@ class Stitcher:
         self.guarded: set[int] = set()  # windows the fall guard searched again
         self.evaluations = 0  # objective points and calls of the windows solved here (basin.Evaluator)
         self.objective_calls = 0
+        self.window_work: list[tuple[int, float, int]] = []  # (window, wall s, calls) per window solved here
         self.last_stop = -1  # last frame kept (-1: none)
 
     @classmethod
@@ -192,4 +196,4 @@ class Stitcher:
             loss_history=np.asarray(self.history), cancelled=cancelled, nonfinite=nonfinite,
             join_jumps_m=np.asarray(self.jumps), frames_done=self.last_stop + 1 if have else 0,
             guarded_windows=sorted(self.guarded), evaluations=self.evaluations,
-            objective_calls=self.objective_calls)
+            objective_calls=self.objective_calls, window_work=list(self.window_work))

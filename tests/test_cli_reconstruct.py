@@ -29,6 +29,11 @@ def test_reconstruct_writes_result_and_metrics(demo_dir, tmp_path, tiny_objectiv
     n, calls = res.settings["evaluations"], res.settings["objective_calls"]
     assert 0 < calls <= n
     assert f"{n} points evaluated in {calls} calls" in printed.out
+    # and window by window: every window's calls, summing to the search's
+    work = res.settings["window_work"]
+    assert [r["window"] for r in work] == list(range(len(res.settings["window_starts"])))
+    assert sum(r["calls"] for r in work) == calls
+    assert f"windows: {len(work)} in " in printed.out
     # the demo's rendered video has no vertical lines: the feet set the ground, and both say so
     assert rep["ground_from"] == "feet" and "ground: tilt and height from the feet" in printed.err
 

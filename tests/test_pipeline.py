@@ -366,3 +366,28 @@ def test_the_result_counts_the_searchs_points_and_calls(demo_setup, tiny_setting
             assert out.evaluations <= counted.points and out.objective_calls < out.evaluations
         else:
             assert out.evaluations == counted.points == counted.calls
+
+
+def test_each_windows_seconds_and_calls_are_the_ones_it_spent(demo_setup, tiny_settings, tiny_objective):
+    """window_work holds, per window, the calls that reached the objective between the end of the
+    previous window and the end of this one, and seconds within that span, counted outside the
+    optimiser (on_window after each window); window_work_line reads them back."""
+    import time
+
+    from diffphy_core import basin, optimize
+
+    counted = _CountingObjective(tiny_objective)
+    marks = [(time.time(), 0)]
+    out = optimize.optimize(demo_setup, tiny_settings, objective=counted,
+                            on_window=lambda ckpt: marks.append((time.time(), counted.calls)))
+    assert [w for w, _, _ in out.window_work] == list(range(len(out.plan.starts))) and len(out.plan.starts) >= 2
+    for (w, seconds, calls), (t_a, c_a), (t_b, c_b) in zip(out.window_work, marks, marks[1:]):
+        assert calls == c_b - c_a > 0, w
+        assert 0 < seconds <= t_b - t_a, w
+    assert sum(c for _, _, c in out.window_work) == out.objective_calls
+    rows = [{"window": w, "seconds": s, "calls": c} for w, s, c in out.window_work]
+    line = basin.window_work_line({"window_work": rows, "guarded_windows": [1]})
+    lo, hi = min(c for _, _, c in out.window_work), max(c for _, _, c in out.window_work)
+    assert line.startswith(f"windows: {len(rows)} in ") and f"{lo}-{hi} calls each" in line
+    assert line.endswith("fall guard: window 2 searched again")
+    assert basin.window_work_line({"window_work": []}) == ""

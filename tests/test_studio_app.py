@@ -989,7 +989,8 @@ def test_a_finished_run_says_how_much_search_it_took(monkeypatch):
     from diffphy_core import pipeline
 
     class Result:
-        settings = {"cancelled": False, "evaluations": 120, "objective_calls": 31}
+        settings = {"cancelled": False, "evaluations": 120, "objective_calls": 31, "guarded_windows": [],
+                    "window_work": [{"window": 0, "seconds": 2.5, "calls": 14}, {"window": 1, "seconds": 3.5, "calls": 17}]}
 
     monkeypatch.setattr(pipeline, "reconstruct", lambda *a, **k: Result())
     monkeypatch.setattr(pipeline, "continuity_warning", lambda result: "")
@@ -998,3 +999,4 @@ def test_a_finished_run_says_how_much_search_it_took(monkeypatch):
     w.join(10)
     assert not w.status.running and w.status.message.startswith("done in ")
     assert "(120 points evaluated in 31 calls)" in w.status.message
+    assert "windows: 2 in 2.5-3.5 s (median 3.0 s), 14-17 calls each (median 15.5)" in w.status.message

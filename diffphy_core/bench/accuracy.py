@@ -131,6 +131,8 @@ def reconstruct_and_score(est: KinematicEstimates, settings: Settings, estimates
     rep["first_evaluation_s"] = seen["first_s"]
     rep["evaluations"] = res.settings.get("evaluations")
     rep["objective_calls"] = res.settings.get("objective_calls")
+    rep["window_work"] = res.settings.get("window_work")  # seconds and calls per window (basin.window_work_line)
+    rep["guarded_windows"] = res.settings.get("guarded_windows")
     rep["ground_from"] = setup.ground_from
     rep["swapped_frames"] = int(np.sum(setup.swapped_frames))  # sides exchanged back (side_swaps)
     return rep, res.scene, time.perf_counter() - t0
@@ -154,6 +156,9 @@ def write_and_print(out: dict, json_path: Path | str | None, title: str) -> None
     work = basin.search_work(out)
     if work:
         print(f"search: {work}, the first done at {out.get('first_evaluation_s') or 0.0:.1f} s")
+    windows = basin.window_work_line(out)
+    if windows:
+        print(windows)
     if json_path is not None:
         write_json(json_path, out)
         print(f"wrote {json_path}")

@@ -122,5 +122,8 @@ def run(args: argparse.Namespace) -> int:
     print(metrics.format_table(rep) if hasattr(metrics, "format_table") else json.dumps(rep, indent=2))
     # the search's work in this process (a resumed run counts the windows it solved)
     work = basin.search_work(res.settings)
+    windows = basin.window_work_line(res.settings)
+    if windows:
+        print(windows)
     print(f"wrote {out / 'result.npz'} and {out / 'metrics.json'} ({rep['wall_s']:.1f}s{'; ' + work if work else ''})")
     return 0
