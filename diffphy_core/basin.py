@@ -104,9 +104,10 @@ def search_work(counts: Mapping | None) -> str:
 
 def window_work_line(counts: Mapping | None) -> str:
     """'windows: 12 in 3.9-5.6 s (median 4.6 s), 15-24 calls each (median 17); fall guard: windows
-    4, 8 searched again' (numbered from 1, as the progress lines count them) from a mapping with "window_work" (rows of window, seconds, calls, as a
-    result's settings keep them) and "guarded_windows"; "" without window rows. The one wording
-    of the CLI and the benches."""
+    4, 8 searched again' (numbered from 1, as the progress lines count them), from a mapping with
+    "window_work" (rows of window, seconds, calls, as a result's settings keep them) and
+    "guarded_windows"; "" without window rows. The one wording of the CLI, the benches and the
+    studio."""
     rows = (counts or {}).get("window_work") or []
     if not rows:
         return ""
