@@ -116,8 +116,10 @@ def window_work_line(counts: Mapping | None) -> str:
     line = (f"windows: {len(rows)} in {s.min():.1f}-{s.max():.1f} s (median {np.median(s):.1f} s), "
             f"{c.min()}-{c.max()} calls each (median {np.median(c):g})")
     guarded = (counts or {}).get("guarded_windows") or []
-    return line + (f"; fall guard: window{'s' if len(guarded) > 1 else ''} {', '.join(str(w + 1) for w in guarded)} "
-                   "searched again" if guarded else "; fall guard: none searched again")
+    if not guarded:
+        return line + "; fall guard: none searched again"
+    names = ", ".join(str(w + 1) for w in guarded)
+    return f"{line}; fall guard: window{'s' if len(guarded) > 1 else ''} {names} searched again"
 
 
 class Evaluator:

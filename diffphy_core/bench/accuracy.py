@@ -129,10 +129,9 @@ def reconstruct_and_score(est: KinematicEstimates, settings: Settings, estimates
         res.save(result_path)
     rep = metrics.report(res, estimates=estimates_2d, reference=reference)
     rep["first_evaluation_s"] = seen["first_s"]
-    rep["evaluations"] = res.settings.get("evaluations")
-    rep["objective_calls"] = res.settings.get("objective_calls")
-    rep["window_work"] = res.settings.get("window_work")  # seconds and calls per window (basin.window_work_line)
-    rep["guarded_windows"] = res.settings.get("guarded_windows")
+    # the search's work, in all and window by window (basin.search_work, basin.window_work_line)
+    for key in ("evaluations", "objective_calls", "window_work", "guarded_windows"):
+        rep[key] = res.settings.get(key)
     rep["ground_from"] = setup.ground_from
     rep["swapped_frames"] = int(np.sum(setup.swapped_frames))  # sides exchanged back (side_swaps)
     return rep, res.scene, time.perf_counter() - t0
